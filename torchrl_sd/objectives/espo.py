@@ -1,0 +1,98 @@
+"""SD-ESPO: the unclipped ratio surrogate of ESPO with sample dropout."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import PPOLoss
+
+from torchrl_sd.masks import SIDES, OnEmpty, Side, check_choice, ratio_dropout_mask
+from torchrl_sd.objectives._dropout import SampleDropoutLossMixin
+
+
+class SDESPOLoss(SampleDropoutLossMixin, PPOLoss):
+    r"""ESPO's unclipped surrogate with sample dropout (SD-ESPO, Lin et al.).
+
+    ESPO (Sun et al., "You May Not Need Ratio Clipping in PPO") optimises the plain importance
+    ratio surrogate and bounds the policy change by stopping the epochs early (see
+    :class:`~torchrl_sd.EarlyStopOnRatioDeviation`). Sample dropout removes the samples whose
+    ratio left ``(1 - delta, 1 + delta)``:
+
+    .. math::
+
+        L_\pi = -\frac{\sum_i m_i r_i A_i}{\max(\sum_i m_i, 1)}, \qquad
+        m_i = 1[|r_i - 1| < \delta]
+
+    with the critic loss and the advantage statistics over the same kept samples (see
+    :class:`~torchrl_sd.SDClipPPOLoss`). ``delta=None`` is plain ESPO, that is TorchRL's
+    :class:`~torchrl.objectives.PPOLoss`.
+
+    Args:
+        actor_network: the policy, a probabilistic TensorDict module.
+        critic_network: the value network.
+
+    Keyword Args:
+        delta: the dropout threshold (default 0.25, the paper's). ``None`` disables dropout.
+        side: ``"both"`` (SD-ESPO), ``"left"`` (LSD-ESPO) or ``"right"`` (RSD-ESPO).
+        critic_dropout: mask the critic loss too. Default ``True`` (the paper's equation);
+            the authors' release turns it off for SD-ESPO.
+        on_empty: ``"keep_all"`` (default) or ``"skip"``, as in
+            :class:`~torchrl_sd.SDClipPPOLoss`.
+        **kwargs: forwarded to :class:`~torchrl.objectives.PPOLoss`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import OneHotCategorical, ProbabilisticActor, ValueOperator
+        >>> from torchrl_sd import SDESPOLoss
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(torch.nn.Linear(3, 4), in_keys=["observation"], out_keys=["logits"]),
+        ...     in_keys=["logits"], distribution_class=OneHotCategorical, return_log_prob=True)
+        >>> critic = ValueOperator(torch.nn.Linear(3, 1), in_keys=["observation"])
+        >>> with torch.no_grad():
+        ...     data = actor(TensorDict({"observation": torch.randn(16, 3)}, batch_size=[16]))
+        >>> data["advantage"] = torch.randn(16, 1)
+        >>> data["value_target"] = torch.randn(16, 1)
+        >>> out = SDESPOLoss(actor, critic)(data)
+        >>> float(out["kept_fraction"])  # the data were just sampled: every ratio is 1
+        1.0
+    """
+
+    @dataclass
+    class _AcceptedKeys(PPOLoss._AcceptedKeys):
+        """The keys of :class:`~torchrl.objectives.PPOLoss`, plus the dropout mask.
+
+        Attributes:
+            sample_dropout_mask (NestedKey): where a precomputed dropout mask is read from.
+                Defaults to ``"sample_dropout_mask"``.
+        """
+
+        sample_dropout_mask: NestedKey = "sample_dropout_mask"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential | None = None,
+        critic_network: TensorDictModule | None = None,
+        *,
+        delta: float | None = 0.25,
+        side: Side = "both",
+        critic_dropout: bool = True,
+        on_empty: OnEmpty = "keep_all",
+        **kwargs: Any,
+    ) -> None:
+        check_choice("side", side, SIDES)
+        self.delta = delta
+        self.side = side
+        self._init_sample_dropout(delta, critic_dropout, on_empty)
+        super().__init__(actor_network, critic_network, **kwargs)
+
+    def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor:
+        return ratio_dropout_mask(log_weight, self.delta, self.side)

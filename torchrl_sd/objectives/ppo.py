@@ -1,0 +1,139 @@
+"""SD-PPO: TorchRL's clipped PPO loss with sample dropout."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import ClipPPOLoss
+
+from torchrl_sd.masks import SIDES, OnEmpty, Side, check_choice, ratio_dropout_mask
+from torchrl_sd.objectives._dropout import SampleDropoutLossMixin
+from torchrl_sd.stats import masked_mean
+
+
+class SDClipPPOLoss(SampleDropoutLossMixin, ClipPPOLoss):
+    r"""Clipped PPO with sample dropout (SD-PPO, Lin et al.): a drop-in for :class:`~torchrl.objectives.ClipPPOLoss`.
+
+    With ``r_i = pi(a_i|s_i) / pi_old(a_i|s_i)`` and the dropout indicator
+    ``m_i = 1[|r_i - 1| < delta]`` (computed without gradient, before the step),
+
+    .. math::
+
+        L_\pi = -\frac{\sum_i m_i \min(r_i A_i, \operatorname{clip}(r_i, 1-\epsilon, 1+\epsilon) A_i)}
+                      {\max(\sum_i m_i, 1)},
+        \qquad
+        L_V = c_V \frac{\sum_i m_i \, \ell(V(s_i), R_i)}{\max(\sum_i m_i, 1)}
+
+    and, with ``normalize_advantage=True``, the advantages are standardised with the mean and
+    std of the kept samples. The mask is ANDed with TorchRL's own validity masks
+    (``loss_mask_key``). A mask already present in the input under the ``sample_dropout_mask``
+    key is used as is. The entropy bonus is averaged over every valid sample.
+
+    Every argument of :class:`~torchrl.objectives.ClipPPOLoss` is accepted with the same default,
+    so replacing the class name is enough; ``delta=None`` gives exactly ``ClipPPOLoss``.
+
+    Args:
+        actor_network: the policy, a probabilistic TensorDict module.
+        critic_network: the value network.
+
+    Keyword Args:
+        delta: the dropout threshold (default 1.0, the paper's MuJoCo setting; 0.5 for DMControl
+            and Atari). ``None`` disables dropout.
+        side: ``"both"`` (SD, ``|r-1| < delta``), ``"left"`` (LSD, ``1-r < delta``) or
+            ``"right"`` (RSD, ``r-1 < delta``).
+        critic_dropout: mask the critic loss too (default ``True``, the paper and the release).
+        on_empty: when a minibatch keeps no sample, ``"keep_all"`` (default, the release) keeps
+            every valid sample; ``"skip"`` makes the losses exactly zero.
+        **kwargs: forwarded to :class:`~torchrl.objectives.ClipPPOLoss` (``clip_epsilon``,
+            ``entropy_coeff``, ``critic_coeff``, ``loss_critic_type``, ``normalize_advantage``,
+            ``functional``, ``reduction``, ...).
+
+    The output holds ``loss_objective``, ``loss_critic``, ``loss_entropy``, ``entropy``,
+    ``clip_fraction`` (over kept samples) and the diagnostics ``kept_fraction``,
+    ``surrogate_variance``, ``ratio_max``, ``ratio_min``, ``ratio_mean_bias``,
+    ``ratio_deviation``, ``kl_approx`` and ``ESS``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+        >>> from torchrl_sd import SDClipPPOLoss
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> n_obs, n_act, batch = 3, 2, 8
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(
+        ...         torch.nn.Sequential(torch.nn.Linear(n_obs, 2 * n_act), NormalParamExtractor()),
+        ...         in_keys=["observation"], out_keys=["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], distribution_class=TanhNormal)
+        >>> critic = ValueOperator(torch.nn.Linear(n_obs, 1), in_keys=["observation"])
+        >>> loss = SDClipPPOLoss(actor, critic, delta=0.5, normalize_advantage=True)
+        >>> data = TensorDict({
+        ...     "observation": torch.randn(batch, n_obs),
+        ...     "action": torch.rand(batch, n_act) * 1.8 - 0.9,
+        ...     "action_log_prob": torch.randn(batch),
+        ...     "advantage": torch.randn(batch, 1),
+        ...     "value_target": torch.randn(batch, 1),
+        ... }, batch_size=[batch])
+        >>> out = loss(data)
+        >>> (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+        >>> bool(0 <= out["kept_fraction"] <= 1)
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
+        """The keys of :class:`~torchrl.objectives.ClipPPOLoss`, plus the dropout mask.
+
+        Attributes:
+            sample_dropout_mask (NestedKey): where a precomputed dropout mask is read from
+                (written by :class:`~torchrl_sd.SampleDropoutTransform`). Defaults to
+                ``"sample_dropout_mask"``.
+        """
+
+        sample_dropout_mask: NestedKey = "sample_dropout_mask"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    surrogate_diagnostic_keys = ("clip_fraction",)
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential | None = None,
+        critic_network: TensorDictModule | None = None,
+        *,
+        delta: float | None = 1.0,
+        side: Side = "both",
+        critic_dropout: bool = True,
+        on_empty: OnEmpty = "keep_all",
+        **kwargs: Any,
+    ) -> None:
+        check_choice("side", side, SIDES)
+        self.delta = delta
+        self.side = side
+        self._init_sample_dropout(delta, critic_dropout, on_empty)
+        super().__init__(actor_network, critic_network, **kwargs)
+
+    def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor:
+        return ratio_dropout_mask(log_weight, self.delta, self.side)
+
+    def _surrogate(
+        self,
+        log_weight: torch.Tensor,
+        log_is_weight: torch.Tensor | None,
+        advantage: torch.Tensor,
+        kept: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """``min(r A, clip(r, 1-eps, 1+eps) A)``; the clip fraction is over the kept samples."""
+        clipped_log_weight = log_weight.clamp(*self._clip_bounds)
+        clipped = clipped_log_weight != log_weight
+        if log_is_weight is not None:
+            log_weight = log_weight + log_is_weight
+            clipped_log_weight = clipped_log_weight + log_is_weight
+        gain = torch.minimum(log_weight.exp() * advantage, clipped_log_weight.exp() * advantage)
+        return gain, {"clip_fraction": masked_mean(clipped.to(gain.dtype), kept)}

@@ -1,0 +1,139 @@
+"""Masked statistics and divergences used by the sample-dropout losses (SPEC sections 2 and 5).
+
+Every reduction over samples in this package goes through :func:`masked_mean`, which is the
+SPEC's ``sum(m * x) / max(sum(m), 1)``. A ``mask`` of ``None`` means "every sample". Masked-out
+positions are *selected away* (``torch.where``), never multiplied by zero, so a non-finite value
+in a dropped sample cannot leak into the result or its gradient.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import distributions as d
+
+
+def _select(x: torch.Tensor, mask: torch.Tensor | None, fill: float = 0.0) -> torch.Tensor:
+    if mask is None:
+        return x
+    return torch.where(mask.expand_as(x), x, torch.full_like(x, fill))
+
+
+def mask_count(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Number of kept entries of ``x`` as a tensor of ``x``'s dtype (``x.numel()`` without mask)."""
+    if mask is None:
+        return torch.tensor(x.numel(), dtype=x.dtype, device=x.device)
+    return mask.expand_as(x).sum().to(x.dtype)
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``sum(m * x) / max(sum(m), 1)``: the mean over kept entries, 0 when none is kept.
+
+    Examples:
+        >>> import torch
+        >>> x = torch.tensor([1.0, 2.0, 6.0])
+        >>> masked_mean(x, torch.tensor([True, False, True]))
+        tensor(3.5000)
+        >>> masked_mean(x, torch.zeros(3, dtype=torch.bool))
+        tensor(0.)
+    """
+    return _select(x, mask).sum() / mask_count(x, mask).clamp_min(1)
+
+
+def masked_variance(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Population variance over kept entries, ``mean_m(x^2) - mean_m(x)^2`` (computed centred).
+
+    Examples:
+        >>> import torch
+        >>> masked_variance(torch.tensor([1.0, 3.0, 100.0]), torch.tensor([True, True, False]))
+        tensor(1.)
+    """
+    centred = x - masked_mean(x, mask)
+    return masked_mean(centred * centred, mask)
+
+
+def masked_max(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Maximum over kept entries (``-inf`` when none is kept)."""
+    return _select(x, mask, float("-inf")).max()
+
+
+def masked_min(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Minimum over kept entries (``+inf`` when none is kept)."""
+    return _select(x, mask, float("inf")).min()
+
+
+def masked_standardize(
+    x: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    exclude_dims: tuple[int, ...] = (),
+    eps: float | None = None,
+) -> torch.Tensor:
+    """``(x - mean_m(x)) / max(std_m(x), eps)`` with mean and unbiased std over kept entries.
+
+    With every entry kept this is exactly TorchRL's advantage standardisation (unbiased std,
+    ``eps`` = float32 resolution), so a mask that keeps everything changes nothing. Dropped entries
+    are standardised with the kept statistics too (they are masked out of the loss later).
+
+    Args:
+        x: the values, typically advantages.
+        mask: the kept entries, broadcastable to ``x``.
+        exclude_dims: dimensions kept independent (statistics are taken per index along them).
+        eps: lower bound on the std; defaults to ``torch.finfo(torch.float).resolution``.
+
+    Examples:
+        >>> import torch
+        >>> x = torch.tensor([1.0, 3.0, 50.0])
+        >>> masked_standardize(x, torch.tensor([True, True, False]))
+        tensor([-0.7071,  0.7071, 33.9411])
+    """
+    if eps is None:
+        eps = torch.finfo(torch.float).resolution
+    excluded = {dim % x.ndim for dim in exclude_dims}
+    dims = [dim for dim in range(x.ndim) if dim not in excluded]
+    weight = torch.ones_like(x) if mask is None else mask.expand_as(x).to(x.dtype)
+    count = weight.sum(dims, keepdim=True)
+    mean = torch.where(weight.bool(), x, 0).sum(dims, keepdim=True) / count.clamp_min(1)
+    squared = torch.where(weight.bool(), (x - mean).pow(2), 0).sum(dims, keepdim=True)
+    std = (squared / (count - 1).clamp_min(1)).sqrt()
+    return (x - mean) / std.clamp_min(eps)
+
+
+def effective_sample_size(log_weight: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Normalised effective sample size ``(sum w)^2 / (n * sum w^2)`` of the kept importance weights.
+
+    Examples:
+        >>> import torch
+        >>> effective_sample_size(torch.zeros(4))
+        tensor(1.)
+    """
+    log_w = _select(log_weight, mask, float("-inf")).flatten()
+    ess = (2 * log_w.logsumexp(0) - (2 * log_w).logsumexp(0)).exp()
+    return ess / mask_count(log_weight, mask).clamp_min(1)
+
+
+def per_sample_kl(
+    old_dist: d.Distribution, new_dist: d.Distribution, log_ratio: torch.Tensor
+) -> torch.Tensor:
+    """``KL(pi_old(.|s) || pi(.|s))`` per sample.
+
+    Analytic when torch knows the pair of distributions (Gaussian, categorical, one-hot
+    categorical, TorchRL's ``TanhNormal``); otherwise the unbiased, non-negative estimator
+    ``(r - 1) - log r`` on the stored action, with ``log r = log_ratio``.
+
+    Args:
+        old_dist: the distribution before the update (no gradient).
+        new_dist: the current distribution.
+        log_ratio: ``log pi(a|s) - log pi_old(a|s)`` for the stored actions.
+
+    Examples:
+        >>> import torch
+        >>> from torch.distributions import Normal, Independent
+        >>> old = Independent(Normal(torch.zeros(2, 1), torch.ones(2, 1)), 1)
+        >>> new = Independent(Normal(torch.tensor([[0.0], [1.0]]), torch.ones(2, 1)), 1)
+        >>> per_sample_kl(old, new, log_ratio=torch.zeros(2))
+        tensor([0.0000, 0.5000])
+    """
+    try:
+        return d.kl_divergence(old_dist, new_dist)
+    except NotImplementedError:
+        return log_ratio.exp() - 1 - log_ratio

@@ -35,9 +35,7 @@ def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 
 
 @torch.no_grad()
-def ratio_dropout_mask(
-    log_ratio: torch.Tensor, delta: float, side: Side = "both"
-) -> torch.Tensor:
+def ratio_dropout_mask(log_ratio: torch.Tensor, delta: float, side: Side = "both") -> torch.Tensor:
     """The ratio-based dropout indicator (paper eq. ``dropout_indicator`` and its ablations).
 
     With ``r = exp(log_ratio)`` a sample is kept when

@@ -49,7 +49,9 @@ def conjugate_gradient(
     return x
 
 
-def trust_region_step(direction: torch.Tensor, fisher_direction: torch.Tensor, max_kl: float) -> torch.Tensor:
+def trust_region_step(
+    direction: torch.Tensor, fisher_direction: torch.Tensor, max_kl: float
+) -> torch.Tensor:
     """Scale a search direction ``x`` to the KL radius: ``s = x * sqrt(2 * max_kl / x.F.x)``.
 
     Examples:

@@ -98,7 +98,9 @@ def masked_standardize(
     return (x - mean) / std.clamp_min(eps)
 
 
-def effective_sample_size(log_weight: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+def effective_sample_size(
+    log_weight: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
     """Normalised effective sample size ``(sum w)^2 / (n * sum w^2)`` of the kept importance weights.
 
     Examples:

@@ -1,0 +1,312 @@
+"""TRPO and SD-TRPO: the natural-gradient trust-region update with KL-based sample dropout."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import PPOLoss
+
+from torchrl_sd.masks import OnEmpty, apply_on_empty, check_threshold, kl_dropout_mask
+from torchrl_sd.natural_gradient import (
+    assign_flat_parameters,
+    conjugate_gradient,
+    flat_grad,
+    flat_parameters,
+    trust_region_step,
+)
+from torchrl_sd.objectives._dropout import SampleDropoutLossMixin
+from torchrl_sd.stats import mask_count, masked_mean, masked_standardize, per_sample_kl
+
+
+class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
+    r"""TRPO with KL-based sample dropout (SD-TRPO, Lin et al.); ``rho=None`` is plain TRPO.
+
+    The actor is updated by :meth:`update_actor`, one natural-gradient step per batch that
+    maximises the surrogate over the kept samples under a KL trust region,
+
+    .. math::
+
+        \max_\theta \frac{\sum_i m_i r_i(\theta) A_i}{\max(\sum_i m_i, 1)}
+        \quad \text{s.t.} \quad
+        \overline{KL}(\pi_{old} \| \pi_\theta) \le \text{max\_kl},
+        \qquad m_i = 1[KL(\pi_{old}(\cdot|s_i) \| \pi_{\tilde\theta}(\cdot|s_i)) < \rho]
+
+    where :math:`\tilde\theta` is the full natural-gradient step computed on every sample
+    (SPEC section 4: step on all samples, per-sample KL to that trial policy, mask, then the
+    masked gradient, conjugate gradient again and the line search on the masked surrogate; the
+    authors' release computed this mask but never applied it). The step is found by
+    ``cg_iterations`` of conjugate gradient on Fisher-vector products of the mean KL (plus
+    ``cg_damping * v``), scaled to ``s = x sqrt(2 max_kl / x.F.x)``, and backtracked by
+    ``backtrack_coeff`` up to ``line_search_steps`` times until the mean KL is at most
+    ``kl_tolerance * max_kl`` and the surrogate improved; otherwise the parameters are restored.
+
+    :meth:`forward` returns, like every TorchRL loss, ``loss_objective`` (the negative
+    surrogate), ``loss_critic`` (unmasked: train the critic with ordinary gradient steps on it)
+    and the diagnostics of :class:`~torchrl_sd.SDClipPPOLoss`.
+
+    Args:
+        actor_network: the policy, a probabilistic TensorDict module.
+        critic_network: the value network.
+
+    Keyword Args:
+        rho: the KL dropout threshold (default 0.01, the release's ``rho = max_kl``); ``None``
+            disables dropout.
+        max_kl: the trust-region radius (default 0.01, the release's MuJoCo setting).
+        cg_iterations: conjugate-gradient iterations (default 10).
+        cg_damping: Fisher damping (default 0.1).
+        line_search_steps: maximum backtracking steps (default 10).
+        backtrack_coeff: step shrink factor per backtrack (default 0.5, the release's halvings;
+            the paper's table says 0.8).
+        kl_tolerance: accept a step whose mean KL is at most ``kl_tolerance * max_kl`` (1.5).
+        critic_dropout: mask the critic loss with a mask present in the input (default False).
+        on_empty: ``"keep_all"`` (default) or ``"skip"`` (no step) when every sample is dropped.
+        normalize_advantage: standardise the advantages over the samples in use (default True).
+        entropy_bonus: add an entropy term to ``forward`` (default False; TRPO uses none).
+        loss_critic_type: the critic distance (default ``"l2"``).
+        **kwargs: forwarded to :class:`~torchrl.objectives.PPOLoss`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
+        >>> from torchrl_sd import SDTRPOLoss
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(
+        ...         torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor()),
+        ...         in_keys=["observation"], out_keys=["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], distribution_class=IndependentNormal, return_log_prob=True)
+        >>> critic = ValueOperator(torch.nn.Linear(3, 1), in_keys=["observation"])
+        >>> with torch.no_grad():
+        ...     data = actor(TensorDict({"observation": torch.randn(64, 3)}, batch_size=[64]))
+        >>> data["advantage"] = torch.randn(64, 1)
+        >>> data["value_target"] = torch.randn(64, 1)
+        >>> loss = SDTRPOLoss(actor, critic, rho=0.01, max_kl=0.01)
+        >>> info = loss.update_actor(data)
+        >>> bool(info["step_accepted"]) and float(info["kl"]) <= 1.5 * 0.01
+        True
+        >>> loss(data)["loss_critic"].backward()  # then step the critic's optimizer
+    """
+
+    @dataclass
+    class _AcceptedKeys(PPOLoss._AcceptedKeys):
+        """The keys of :class:`~torchrl.objectives.PPOLoss`, plus the dropout mask.
+
+        Attributes:
+            sample_dropout_mask (NestedKey): where a precomputed dropout mask is read from.
+                Defaults to ``"sample_dropout_mask"``.
+        """
+
+        sample_dropout_mask: NestedKey = "sample_dropout_mask"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    threshold_name = "rho"
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential | None = None,
+        critic_network: TensorDictModule | None = None,
+        *,
+        rho: float | None = 0.01,
+        max_kl: float = 0.01,
+        cg_iterations: int = 10,
+        cg_damping: float = 0.1,
+        line_search_steps: int = 10,
+        backtrack_coeff: float = 0.5,
+        kl_tolerance: float = 1.5,
+        critic_dropout: bool = False,
+        on_empty: OnEmpty = "keep_all",
+        normalize_advantage: bool = True,
+        entropy_bonus: bool = False,
+        loss_critic_type: str = "l2",
+        **kwargs: Any,
+    ) -> None:
+        check_threshold("max_kl", max_kl)
+        if max_kl is None:
+            raise ValueError("max_kl must be a positive number, got None.")
+        check_threshold("cg_damping", cg_damping)
+        check_threshold("kl_tolerance", kl_tolerance)
+        if not 0 < backtrack_coeff < 1:
+            raise ValueError(f"backtrack_coeff must lie in (0, 1), got {backtrack_coeff!r}.")
+        for name, value in (
+            ("cg_iterations", cg_iterations),
+            ("line_search_steps", line_search_steps),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        self.rho = rho
+        self.max_kl = max_kl
+        self.cg_iterations = cg_iterations
+        self.cg_damping = cg_damping
+        self.line_search_steps = line_search_steps
+        self.backtrack_coeff = backtrack_coeff
+        self.kl_tolerance = kl_tolerance
+        self._init_sample_dropout(rho, critic_dropout, on_empty)
+        super().__init__(
+            actor_network,
+            critic_network,
+            normalize_advantage=normalize_advantage,
+            entropy_bonus=entropy_bonus,
+            loss_critic_type=loss_critic_type,
+            **kwargs,
+        )
+
+    def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor:
+        """Outside :meth:`update_actor`, KL to the behaviour policy by the ``(r-1) - log r`` estimator."""
+        log_ratio = log_weight.detach()
+        return kl_dropout_mask(log_ratio.exp() - 1 - log_ratio, self.rho)
+
+    def _actor_parameters(self) -> list[torch.Tensor]:
+        if self.functional:
+            return list(self.actor_network_params.values(True, True))
+        return list(self.actor_network.parameters())
+
+    def _policy_terms(
+        self,
+        tensordict: TensorDictBase,
+        advantage: torch.Tensor,
+        old_dist: torch.distributions.Distribution,
+        valid: torch.Tensor | None,
+        kept: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Surrogate over ``kept``, mean KL over ``valid`` and per-sample KL, at the current θ."""
+        log_weight, dist, _, log_is_weight = self._log_weight(
+            tensordict, adv_shape=advantage.shape[:-1]
+        )
+        in_use = valid if kept is None else kept
+        if self.normalize_advantage:
+            advantage = masked_standardize(
+                advantage, in_use, exclude_dims=tuple(self.normalize_advantage_exclude_dims)
+            )
+        gain, _ = self._surrogate(log_weight, log_is_weight, advantage, in_use)
+        kl = per_sample_kl(old_dist, dist, log_weight.squeeze(-1)).unsqueeze(-1)
+        return masked_mean(gain, in_use), masked_mean(kl, valid), kl
+
+    def _natural_gradient_step(
+        self,
+        tensordict: TensorDictBase,
+        advantage: torch.Tensor,
+        old_dist: torch.distributions.Distribution,
+        valid: torch.Tensor | None,
+        kept: torch.Tensor | None,
+        params: list[torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The trust-region step ``s`` on the surrogate over ``kept``, ``g.s``, and the surrogate."""
+        surrogate, mean_kl, _ = self._policy_terms(tensordict, advantage, old_dist, valid, kept)
+        gradient = flat_grad(surrogate, params, retain_graph=True)
+        kl_gradient = flat_grad(mean_kl, params, create_graph=True)
+
+        def fisher_vector_product(vector: torch.Tensor) -> torch.Tensor:
+            hessian_vector = flat_grad(kl_gradient @ vector, params, retain_graph=True)
+            return hessian_vector + self.cg_damping * vector
+
+        direction = conjugate_gradient(
+            fisher_vector_product, gradient, iterations=self.cg_iterations
+        )
+        step = trust_region_step(direction, fisher_vector_product(direction), self.max_kl)
+        return step, gradient @ step, surrogate.detach()
+
+    def update_actor(self, tensordict: TensorDictBase) -> TensorDict:
+        """Perform one (SD-)TRPO update of the actor parameters in place.
+
+        The parameters before the call are the old policy ``pi_old``; the stored log-probs are
+        used for the ratio, the distribution under the current parameters for the KL.
+
+        Args:
+            tensordict: the whole batch, with the advantage (computed by the value estimator
+                when missing), the actions and their log-probs under the behaviour policy.
+
+        Returns:
+            A TensorDict of diagnostics: ``kl`` (mean KL of the final policy),
+            ``line_search_steps`` (trial steps evaluated), ``step_accepted``,
+            ``surrogate_improvement``, ``expected_improvement``, ``kept_fraction`` and the
+            ``sample_dropout_mask`` used (shaped like the batch).
+        """
+        tensordict = tensordict.clone(False)
+        advantage, _ = self._advantage(tensordict)
+        params = self._actor_parameters()
+        old_params = flat_parameters(params)
+        with torch.no_grad():
+            log_weight, old_dist, _, _ = self._log_weight(
+                tensordict, adv_shape=advantage.shape[:-1]
+            )
+        valid = self._validity_mask(tensordict, log_weight)
+
+        kept = None
+        if self.dropout_threshold is not None:
+            keep = tensordict.get(self.tensor_keys.sample_dropout_mask, default=None)
+            if keep is None:
+                step, _, _ = self._natural_gradient_step(
+                    tensordict, advantage, old_dist, valid, None, params
+                )
+                assign_flat_parameters(params, old_params + step)
+                with torch.no_grad():
+                    _, _, trial_kl = self._policy_terms(
+                        tensordict, advantage, old_dist, valid, None
+                    )
+                assign_flat_parameters(params, old_params)
+                keep = kl_dropout_mask(trial_kl, self.rho)
+            else:
+                keep = self._expand_loss_mask(keep.bool(), log_weight)
+            kept = apply_on_empty(keep, valid, self.on_empty)
+
+        step, expected_improvement, old_surrogate = self._natural_gradient_step(
+            tensordict, advantage, old_dist, valid, kept, params
+        )
+        accepted, trials, kl, improvement = self._line_search(
+            tensordict, advantage, old_dist, valid, kept, params, old_params, step, old_surrogate
+        )
+        in_use = valid if kept is None else kept
+        if in_use is None:
+            in_use = torch.ones_like(log_weight, dtype=torch.bool)
+        return TensorDict(
+            {
+                "kl": kl,
+                "line_search_steps": torch.tensor(trials),
+                "step_accepted": torch.tensor(accepted),
+                "surrogate_improvement": improvement,
+                "expected_improvement": expected_improvement.detach(),
+                "kept_fraction": mask_count(log_weight, in_use)
+                / mask_count(log_weight, valid).clamp_min(1),
+                "sample_dropout_mask": in_use.squeeze(-1),
+            }
+        )
+
+    @torch.no_grad()
+    def _line_search(
+        self,
+        tensordict: TensorDictBase,
+        advantage: torch.Tensor,
+        old_dist: torch.distributions.Distribution,
+        valid: torch.Tensor | None,
+        kept: torch.Tensor | None,
+        params: list[torch.Tensor],
+        old_params: torch.Tensor,
+        step: torch.Tensor,
+        old_surrogate: torch.Tensor,
+    ) -> tuple[bool, int, torch.Tensor, torch.Tensor]:
+        """Backtrack along ``step``; keep the first point inside the KL bound that improves."""
+        fraction = 1.0
+        for trial in range(1, self.line_search_steps + 1):
+            assign_flat_parameters(params, old_params + fraction * step)
+            surrogate, mean_kl, _ = self._policy_terms(tensordict, advantage, old_dist, valid, kept)
+            improvement = surrogate - old_surrogate
+            within_region = bool(mean_kl.isfinite()) and mean_kl <= self.kl_tolerance * self.max_kl
+            if within_region and improvement > 0:
+                return True, trial, mean_kl, improvement
+            fraction *= self.backtrack_coeff
+        assign_flat_parameters(params, old_params)
+        return (
+            False,
+            self.line_search_steps,
+            torch.zeros_like(mean_kl),
+            torch.zeros_like(improvement),
+        )

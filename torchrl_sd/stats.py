@@ -103,6 +103,8 @@ def effective_sample_size(
 ) -> torch.Tensor:
     """Normalised effective sample size ``(sum w)^2 / (n * sum w^2)`` of the kept importance weights.
 
+    0 when no weight is kept.
+
     Examples:
         >>> import torch
         >>> effective_sample_size(torch.zeros(4))
@@ -110,7 +112,8 @@ def effective_sample_size(
     """
     log_w = _select(log_weight, mask, float("-inf")).flatten()
     ess = (2 * log_w.logsumexp(0) - (2 * log_w).logsumexp(0)).exp()
-    return ess / mask_count(log_weight, mask).clamp_min(1)
+    count = mask_count(log_weight, mask)
+    return torch.where(count > 0, ess / count.clamp_min(1), torch.zeros_like(ess))
 
 
 def per_sample_kl(

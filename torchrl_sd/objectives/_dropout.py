@@ -132,6 +132,29 @@ class SampleDropoutLossMixin:
             kept = torch.ones_like(log_weight, dtype=torch.bool) if valid is None else valid
         return kept.squeeze(-1)
 
+    def _check_input_keys(self, tensordict: TensorDictBase) -> None:
+        """Raise ``KeyError`` naming the first missing action or log-probability entry."""
+        for name in ("action", "sample_log_prob"):
+            keys = getattr(self.tensor_keys, name)
+            for key in keys if isinstance(keys, list) else [keys]:
+                if tensordict.get(key, default=None) is None:
+                    raise KeyError(
+                        f"The {name} key {key!r} is missing from the input tensordict "
+                        f"(set it with loss.set_keys({name}=...))."
+                    )
+
+    def _sanitize_value_target(
+        self, tensordict: TensorDictBase, in_use: torch.Tensor | None
+    ) -> None:
+        """Zero the value targets of the samples out of the critic loss (see ``forward``)."""
+        target = tensordict.get(self.tensor_keys.value_target, default=None)
+        if in_use is None or target is None:
+            return
+        tensordict.set(
+            self.tensor_keys.value_target,
+            torch.where(self._expand_loss_mask(in_use, target), target, 0),
+        )
+
     # -- advantages -------------------------------------------------------------------------
 
     def _advantage(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, bool]:
@@ -237,6 +260,7 @@ class SampleDropoutLossMixin:
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The losses over the kept samples and the SPEC section 5 diagnostics."""
         tensordict = tensordict.clone(False)
+        self._check_input_keys(tensordict)
         advantage, update_norm = self._advantage(tensordict)
         log_weight, dist, kl_approx, log_is_weight = self._log_weight(
             tensordict, adv_shape=advantage.shape[:-1]
@@ -249,8 +273,15 @@ class SampleDropoutLossMixin:
         _check_advantage_broadcast(advantage, log_weight)
 
         kept_or_valid = valid if kept is None else kept
+        if kept_or_valid is not None:
+            # Samples out of the loss leave the graph: an overflowing ratio (the very samples
+            # dropout removes) times a zero selector would be NaN in the backward pass.
+            advantage = torch.where(kept_or_valid, advantage, 0)
+            surrogate_log_weight = torch.where(kept_or_valid, log_weight, 0)
+        else:
+            surrogate_log_weight = log_weight
         gain, surrogate_diagnostics = self._surrogate(
-            log_weight, log_is_weight, advantage, kept_or_valid
+            surrogate_log_weight, log_is_weight, advantage, kept_or_valid
         )
         td_out = TensorDict({"loss_objective": self._reduce_kept(-gain, tensordict, kept)})
 
@@ -267,8 +298,9 @@ class SampleDropoutLossMixin:
                 self._reduce_kept(self._weighted_loss_entropy(entropy), tensordict, None),
             )
         if self._has_critic:
-            loss_critic, value_clip_fraction, explained_variance = self.loss_critic(tensordict)
             critic_kept = kept if self.critic_dropout else None
+            self._sanitize_value_target(tensordict, valid if critic_kept is None else critic_kept)
+            loss_critic, value_clip_fraction, explained_variance = self.loss_critic(tensordict)
             td_out.set("loss_critic", self._reduce_kept(loss_critic, tensordict, critic_kept))
             if value_clip_fraction is not None:
                 td_out.set("value_clip_fraction", value_clip_fraction)

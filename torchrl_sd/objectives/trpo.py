@@ -186,7 +186,12 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             advantage = masked_standardize(
                 advantage, in_use, exclude_dims=tuple(self.normalize_advantage_exclude_dims)
             )
-        gain, _ = self._surrogate(log_weight, log_is_weight, advantage, in_use)
+        surrogate_log_weight = log_weight
+        if in_use is not None:
+            # as in forward: samples out of the surrogate must not carry NaN gradients
+            advantage = torch.where(in_use, advantage, 0)
+            surrogate_log_weight = torch.where(in_use, log_weight, 0)
+        gain, _ = self._surrogate(surrogate_log_weight, log_is_weight, advantage, in_use)
         kl = per_sample_kl(old_dist, dist, log_weight.squeeze(-1)).unsqueeze(-1)
         return masked_mean(gain, in_use), masked_mean(kl, valid), kl
 

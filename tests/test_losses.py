@@ -1,0 +1,409 @@
+"""SD-PPO and SD-ESPO against the SPEC section 2 equations written out by hand, and against TorchRL."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from conftest import make_actor, make_batch, make_critic
+from torchrl.objectives import ClipPPOLoss, PPOLoss
+
+from torchrl_sd import SDClipPPOLoss, SDESPOLoss
+
+EPS = 0.2
+
+
+def hand_terms(actor, critic, batch, delta, side="both", valid=None, normalize=True):
+    """Ratio, mask, normalised advantage, value and log-prob of the batch, from first principles."""
+    dist = actor.get_dist(batch)
+    log_prob = dist.log_prob(batch["action"])
+    ratio = (log_prob - batch["action_log_prob"]).exp()
+    with torch.no_grad():
+        r = ratio.detach()
+        if delta is None:
+            keep = torch.ones_like(r, dtype=torch.bool)
+        elif side == "both":
+            keep = (r - 1).abs() < delta
+        elif side == "left":
+            keep = 1 - r < delta
+        else:
+            keep = r - 1 < delta
+    if valid is not None:
+        keep = keep & valid
+    advantage = batch["advantage"].squeeze(-1)
+    if normalize:
+        kept_adv = advantage[keep]
+        advantage = (advantage - kept_adv.mean()) / kept_adv.std()
+    value = critic(batch.clone())["state_value"].squeeze(-1)
+    return ratio, keep, advantage, value, dist
+
+
+def hand_clip_ppo(ratio, keep, advantage):
+    gain = torch.minimum(ratio * advantage, ratio.clamp(1 - EPS, 1 + EPS) * advantage)
+    return -(gain * keep).sum() / keep.sum(), gain
+
+
+def grads(loss, module):
+    module.zero_grad()
+    loss.backward()
+    return [p.grad.clone() for p in module.parameters()]
+
+
+@pytest.mark.parametrize("side", ["both", "left", "right"])
+def test_sd_ppo_matches_hand_equations(distribution, side):
+    actor, critic = make_actor(distribution), make_critic()
+    batch = make_batch(actor)
+    delta = 0.3
+    loss = SDClipPPOLoss(
+        actor,
+        critic,
+        delta=delta,
+        side=side,
+        normalize_advantage=True,
+        loss_critic_type="l2",
+        critic_coeff=0.5,
+        entropy_bonus=False,
+    )
+    out = loss(batch)
+
+    ratio, keep, advantage, value, _ = hand_terms(actor, critic, batch, delta, side)
+    assert 0 < keep.sum() < keep.numel(), "the batch must drop some samples and keep some"
+    expected_objective, gain = hand_clip_ppo(ratio, keep, advantage)
+    expected_critic = (
+        0.5 * ((value - batch["value_target"].squeeze(-1)) ** 2 * keep).sum() / keep.sum()
+    )
+    torch.testing.assert_close(out["loss_objective"], expected_objective)
+    torch.testing.assert_close(out["loss_critic"], expected_critic)
+
+    # the gradient is that of the masked loss with the mask held constant
+    got = grads(out["loss_objective"] + out["loss_critic"], torch.nn.ModuleList([actor, critic]))
+    out_hand = expected_objective + expected_critic
+    want = grads(out_hand, torch.nn.ModuleList([actor, critic]))
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w)
+
+    # diagnostics (SPEC section 5)
+    r = ratio.detach()
+    kept_gain = gain.detach()[keep]
+    torch.testing.assert_close(out["kept_fraction"], keep.float().mean())
+    torch.testing.assert_close(out["ratio_max"], r[keep].max())
+    torch.testing.assert_close(out["ratio_min"], r[keep].min())
+    torch.testing.assert_close(out["ratio_mean_bias"], r.mean() - 1)
+    torch.testing.assert_close(out["ratio_deviation"], (r - 1).abs().mean())
+    torch.testing.assert_close(
+        out["surrogate_variance"],
+        (kept_gain**2).mean() - kept_gain.mean() ** 2,
+        atol=1e-5,
+        rtol=1e-4,
+    )
+    clipped = ((r < 1 - EPS) | (r > 1 + EPS))[keep].float().mean()
+    torch.testing.assert_close(out["clip_fraction"], clipped)
+
+
+@pytest.mark.parametrize("side", ["both", "left", "right"])
+def test_sd_espo_matches_hand_equations(distribution, side):
+    actor, critic = make_actor(distribution), make_critic()
+    batch = make_batch(actor)
+    loss = SDESPOLoss(
+        actor,
+        critic,
+        side=side,
+        normalize_advantage=True,
+        loss_critic_type="l2",
+        entropy_bonus=False,
+    )
+    assert loss.delta == 0.25
+    out = loss(batch)
+    ratio, keep, advantage, value, _ = hand_terms(actor, critic, batch, 0.25, side)
+    assert 0 < keep.sum() < keep.numel()
+    torch.testing.assert_close(
+        out["loss_objective"], -(ratio * advantage * keep).sum() / keep.sum()
+    )
+    expected_critic = ((value - batch["value_target"].squeeze(-1)) ** 2 * keep).sum() / keep.sum()
+    torch.testing.assert_close(out["loss_critic"], expected_critic)
+
+
+def test_critic_dropout_off_and_unmasked_entropy():
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor)
+    loss = SDClipPPOLoss(
+        actor, critic, delta=0.3, critic_dropout=False, loss_critic_type="l2", entropy_coeff=0.1
+    )
+    out = loss(batch)
+    ratio, keep, _, value, dist = hand_terms(actor, critic, batch, 0.3, normalize=False)
+    assert not keep.all()
+    torch.testing.assert_close(
+        out["loss_critic"], ((value - batch["value_target"].squeeze(-1)) ** 2).mean()
+    )
+    entropy = dist.entropy()
+    torch.testing.assert_close(out["loss_entropy"], -0.1 * entropy.mean())
+    torch.testing.assert_close(out["entropy"], entropy.detach().mean())
+
+
+def test_advantage_not_normalised_by_default():
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor)
+    out = SDClipPPOLoss(actor, critic, delta=0.3, entropy_bonus=False)(batch)
+    ratio, keep, advantage, _, _ = hand_terms(actor, critic, batch, 0.3, normalize=False)
+    torch.testing.assert_close(out["loss_objective"], hand_clip_ppo(ratio, keep, advantage)[0])
+
+
+def _same_outputs(
+    sd_loss, torchrl_loss, batch, modules, keys=("loss_objective", "loss_critic", "loss_entropy")
+):
+    torch.manual_seed(0)
+    out_sd = sd_loss(batch.clone())
+    torch.manual_seed(0)
+    out_ref = torchrl_loss(batch.clone())
+    for key in keys:
+        torch.testing.assert_close(out_sd[key], out_ref[key], atol=1e-6, rtol=1e-6)
+    total_sd = sum(out_sd[k].sum() for k in keys)
+    total_ref = sum(out_ref[k].sum() for k in keys)
+    for g_sd, g_ref in zip(grads(total_sd, modules[0]), grads(total_ref, modules[1]), strict=True):
+        torch.testing.assert_close(g_sd, g_ref, atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+@pytest.mark.parametrize("functional", [True, False])
+def test_delta_none_equals_torchrl_clip_ppo(distribution, reduction, functional):
+    actor, critic = make_actor(distribution), make_critic()
+    ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)
+    batch = make_batch(actor)
+    batch["collector", "mask"] = torch.arange(batch.numel()) % 5 != 0
+    settings = dict(
+        normalize_advantage=True,
+        entropy_coeff=0.01,
+        critic_coeff=0.5,
+        reduction=reduction,
+        functional=functional,
+    )
+    _same_outputs(
+        SDClipPPOLoss(actor, critic, delta=None, **settings),
+        ClipPPOLoss(ref_actor, ref_critic, **settings),
+        batch,
+        (torch.nn.ModuleList([actor, critic]), torch.nn.ModuleList([ref_actor, ref_critic])),
+    )
+
+
+def test_delta_none_equals_torchrl_ppo_for_espo(distribution):
+    actor, critic = make_actor(distribution), make_critic()
+    ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)
+    batch = make_batch(actor)
+    _same_outputs(
+        SDESPOLoss(actor, critic, delta=None, normalize_advantage=True),
+        PPOLoss(ref_actor, ref_critic, normalize_advantage=True),
+        batch,
+        (torch.nn.ModuleList([actor, critic]), torch.nn.ModuleList([ref_actor, ref_critic])),
+    )
+
+
+def test_a_mask_that_keeps_everything_changes_nothing():
+    """A huge delta keeps every sample: the kept-sample statistics are TorchRL's own."""
+    actor, critic = make_actor("normal"), make_critic()
+    ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)
+    batch = make_batch(actor)
+    _same_outputs(
+        SDClipPPOLoss(actor, critic, delta=1e6, normalize_advantage=True),
+        ClipPPOLoss(ref_actor, ref_critic, normalize_advantage=True),
+        batch,
+        (torch.nn.ModuleList([actor, critic]), torch.nn.ModuleList([ref_actor, ref_critic])),
+    )
+
+
+def test_every_sample_dropped_keep_all_equals_undropped():
+    actor, critic = make_actor("normal"), make_critic()
+    ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)
+    batch = make_batch(actor, log_prob_noise=3.0)
+    loss = SDClipPPOLoss(actor, critic, delta=1e-4, on_empty="keep_all", normalize_advantage=True)
+    assert loss.dropout_mask(batch).sum() == batch.numel(), "keep_all keeps every sample"
+    _same_outputs(
+        loss,
+        ClipPPOLoss(ref_actor, ref_critic, normalize_advantage=True),
+        batch,
+        (torch.nn.ModuleList([actor, critic]), torch.nn.ModuleList([ref_actor, ref_critic])),
+    )
+
+
+@pytest.mark.parametrize("loss_class", [SDClipPPOLoss, SDESPOLoss])
+def test_every_sample_dropped_skip_gives_exact_zero(loss_class):
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor, log_prob_noise=3.0)
+    loss = loss_class(actor, critic, delta=1e-4, on_empty="skip", normalize_advantage=True)
+    out = loss(batch)
+    assert out["loss_objective"].item() == 0.0
+    assert out["loss_critic"].item() == 0.0
+    assert out["kept_fraction"].item() == 0.0
+    modules = torch.nn.ModuleList([actor, critic])
+    for g in grads(out["loss_objective"] + out["loss_critic"], modules):
+        assert torch.equal(g, torch.zeros_like(g))
+    for key, value in out.items():
+        if key not in ("ratio_max", "ratio_min"):  # +-inf over an empty set, by definition
+            assert torch.isfinite(value).all(), key
+
+
+def test_dropout_mask_ands_with_collector_mask():
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor)
+    valid = torch.arange(batch.numel()) % 3 != 0
+    batch["collector", "mask"] = valid
+    loss = SDClipPPOLoss(actor, critic, delta=0.3, normalize_advantage=True, loss_critic_type="l2")
+    out = loss(batch)
+    ratio, keep, advantage, value, _ = hand_terms(actor, critic, batch, 0.3, valid=valid)
+    assert (keep & ~valid).sum() == 0
+    torch.testing.assert_close(out["loss_objective"], hand_clip_ppo(ratio, keep, advantage)[0])
+    torch.testing.assert_close(out["kept_fraction"], keep.sum() / valid.sum())
+    torch.testing.assert_close(loss.dropout_mask(batch), keep)
+    expected_critic = ((value - batch["value_target"].squeeze(-1)) ** 2 * keep).sum() / keep.sum()
+    torch.testing.assert_close(out["loss_critic"], expected_critic)
+
+
+def test_a_nan_in_an_invalid_sample_does_not_leak():
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor)
+    batch["collector", "mask"] = torch.arange(batch.numel()) != 0
+    batch["advantage"][0] = float("nan")
+    batch["value_target"][0] = float("nan")
+    out = SDClipPPOLoss(actor, critic, delta=0.3)(batch)
+    (out["loss_objective"] + out["loss_critic"]).backward()
+    assert torch.isfinite(out["loss_objective"]) and torch.isfinite(out["loss_critic"])
+    for p in list(actor.parameters()) + list(critic.parameters()):
+        assert torch.isfinite(p.grad).all()
+
+
+@pytest.mark.parametrize("loss_class", [SDClipPPOLoss, SDESPOLoss])
+def test_an_overflowing_ratio_is_dropped_without_nan(loss_class):
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor, log_prob_noise=0.0)
+    batch["action_log_prob"][0] = -500.0  # r = exp(~500) = inf in float32
+    loss = loss_class(actor, critic, delta=0.3, normalize_advantage=True)
+    assert not loss.dropout_mask(batch)[0]
+    out = loss(batch)
+    (out["loss_objective"] + out["loss_critic"]).backward()
+    assert torch.isfinite(out["loss_objective"])
+    for p in list(actor.parameters()) + list(critic.parameters()):
+        assert torch.isfinite(p.grad).all()
+
+
+def test_reduction_none_keeps_the_batch_shape():
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor)
+    out = SDClipPPOLoss(actor, critic, delta=0.3, reduction="none", entropy_bonus=False)(batch)
+    ratio, keep, advantage, _, _ = hand_terms(actor, critic, batch, 0.3, normalize=False)
+    gain = hand_clip_ppo(ratio, keep, advantage)[1]
+    assert out["loss_objective"].shape == (batch.numel(),)
+    torch.testing.assert_close(out["loss_objective"], torch.where(keep, -gain, 0.0))
+
+
+def test_custom_keys_and_precomputed_mask():
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor)
+    batch.rename_key_("advantage", "my_advantage")
+    mask = torch.arange(batch.numel()) % 2 == 0
+    batch["my_mask"] = mask
+    loss = SDClipPPOLoss(actor, critic, delta=0.3, entropy_bonus=False)
+    loss.set_keys(advantage="my_advantage", sample_dropout_mask="my_mask")
+    out = loss(batch)
+    dist = actor.get_dist(batch)
+    ratio = (dist.log_prob(batch["action"]) - batch["action_log_prob"]).exp()
+    gain = torch.minimum(
+        ratio * batch["my_advantage"].squeeze(-1),
+        ratio.clamp(1 - EPS, 1 + EPS) * batch["my_advantage"].squeeze(-1),
+    )
+    torch.testing.assert_close(out["loss_objective"], -gain[mask].mean())
+    assert "my_mask" in batch.keys(), "the input is not modified"
+    assert "sample_dropout_mask" not in batch.keys()
+
+
+def test_advantage_is_estimated_when_missing():
+    from torchrl.objectives.value import GAE
+
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor).exclude("advantage", "value_target")
+    batch["next"] = batch.select("observation").apply(torch.randn_like)
+    batch["next", "reward"] = torch.randn(batch.numel(), 1)
+    batch["next", "done"] = torch.zeros(batch.numel(), 1, dtype=torch.bool)
+    batch["next", "terminated"] = torch.zeros(batch.numel(), 1, dtype=torch.bool)
+    loss = SDClipPPOLoss(actor, critic, delta=0.3)
+    loss.make_value_estimator(gamma=0.99, lmbda=0.95)
+    out = loss(batch)
+    reference = batch.clone()
+    GAE(gamma=0.99, lmbda=0.95, value_network=critic)(reference)
+    with_advantage = SDClipPPOLoss(actor, critic, delta=0.3)(reference)
+    torch.testing.assert_close(out["loss_objective"], with_advantage["loss_objective"])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"delta": 0.0}, "delta"),
+        ({"delta": -1.0}, "delta"),
+        ({"delta": "big"}, "delta"),
+        ({"side": "middle"}, "side"),
+        ({"on_empty": "drop"}, "on_empty"),
+        ({"critic_dropout": "yes"}, "critic_dropout"),
+    ],
+)
+@pytest.mark.parametrize("loss_class", [SDClipPPOLoss, SDESPOLoss])
+def test_bad_arguments_name_themselves(loss_class, kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        loss_class(make_actor("normal"), make_critic(), **kwargs)
+
+
+@pytest.mark.parametrize("missing", ["action_log_prob", "action", "value_target"])
+def test_missing_keys_raise_key_error(missing):
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor).exclude(missing)
+    with pytest.raises(KeyError, match=missing):
+        SDClipPPOLoss(actor, critic)(batch)
+
+
+def test_output_keys_are_declared():
+    actor, critic = make_actor("normal"), make_critic()
+    loss = SDClipPPOLoss(actor, critic, delta=0.3)
+    out = loss(make_batch(actor))
+    assert set(loss.out_keys) <= set(out.keys())
+    for key in (
+        "kept_fraction",
+        "surrogate_variance",
+        "ratio_max",
+        "ratio_min",
+        "ratio_mean_bias",
+        "ratio_deviation",
+        "kl_approx",
+        "clip_fraction",
+        "ESS",
+    ):
+        assert key in loss.out_keys
+
+
+def test_ratio_statistics_after_a_step():
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor, log_prob_noise=0.0)
+    loss = SDESPOLoss(actor, critic)
+    optimizer = torch.optim.SGD(actor.parameters(), lr=0.5)
+    out = loss(batch)
+    out["loss_objective"].backward()
+    optimizer.step()
+    stats = loss.ratio_statistics(batch)
+    with torch.no_grad():
+        ratio = (actor.get_dist(batch).log_prob(batch["action"]) - batch["action_log_prob"]).exp()
+    torch.testing.assert_close(stats["ratio_deviation"], (ratio - 1).abs().mean())
+    torch.testing.assert_close(stats["ratio_max"], ratio.max())
+    assert stats["ratio_deviation"] > 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor)
+    cpu = SDClipPPOLoss(actor, critic, delta=0.3, normalize_advantage=True)(batch)
+    cuda_loss = SDClipPPOLoss(
+        copy.deepcopy(actor).cuda(),
+        copy.deepcopy(critic).cuda(),
+        delta=0.3,
+        normalize_advantage=True,
+    )
+    gpu = cuda_loss(batch.cuda())
+    for key in ("loss_objective", "loss_critic", "kept_fraction"):
+        torch.testing.assert_close(gpu[key].cpu(), cpu[key], atol=1e-5, rtol=1e-5)

@@ -7,6 +7,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import distributions as d
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import (
     IndependentNormal,
     OneHotCategorical,
@@ -52,7 +53,7 @@ def make_batch(
     generator = torch.Generator().manual_seed(seed)
     observation = torch.randn(n, N_OBS, generator=generator)
     torch.manual_seed(seed)
-    with torch.no_grad():
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         data = actor(TensorDict({"observation": observation}, batch_size=[n]))
     noise = log_prob_noise * torch.randn(n, generator=generator)
     data["action_log_prob"] = data["action_log_prob"] + noise

@@ -100,7 +100,8 @@ class EarlyStopOnRatioDeviation(TrainerHookBase):
 
     def _log_after_step(self, batch: TensorDictBase) -> dict[str, float]:
         self.after_step(batch)
-        logs = {"ratio_deviation": self.last_deviation}
+        # not "ratio_deviation": that is the loss's own (before-step) diagnostic
+        logs = {"early_stop_ratio_deviation": self.last_deviation}
         if self.stop_step == self.steps:
             logs["early_stop_step"] = float(self.stop_step)
         return logs

@@ -160,7 +160,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         )
 
     def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor:
-        """Outside :meth:`update_actor`, KL to the behaviour policy by the ``(r-1) - log r`` estimator."""
+        """In :meth:`forward`: KL to the behaviour policy by the ``(r-1) - log r`` estimator."""
         log_ratio = log_weight.detach()
         return kl_dropout_mask(log_ratio.exp() - 1 - log_ratio, self.rho)
 
@@ -219,6 +219,63 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         step = trust_region_step(direction, fisher_vector_product(direction), self.max_kl)
         return step, gradient @ step, surrogate.detach()
 
+    def _trial_step_mask(
+        self,
+        tensordict: TensorDictBase,
+        advantage: torch.Tensor,
+        old_dist: torch.distributions.Distribution,
+        valid: torch.Tensor | None,
+        params: list[torch.Tensor],
+    ) -> torch.Tensor:
+        """SPEC 4 steps (1)-(3): ``KL(pi_old || pi_trial) < rho`` after the full step on all samples.
+
+        The parameters are restored before returning.
+        """
+        old_params = flat_parameters(params)
+        step, _, _ = self._natural_gradient_step(
+            tensordict, advantage, old_dist, valid, None, params
+        )
+        assign_flat_parameters(params, old_params + step)
+        with torch.no_grad():
+            _, _, trial_kl = self._policy_terms(tensordict, advantage, old_dist, valid, None)
+        assign_flat_parameters(params, old_params)
+        return kl_dropout_mask(trial_kl, self.rho)
+
+    def _old_policy(
+        self, tensordict: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.distributions.Distribution, torch.Tensor | None]:
+        """Advantage, log-weight, the current (= old) distribution without gradient, validity."""
+        advantage, _ = self._advantage(tensordict)
+        with torch.no_grad():
+            log_weight, old_dist, _, _ = self._log_weight(
+                tensordict, adv_shape=advantage.shape[:-1]
+            )
+        return advantage, log_weight, old_dist, self._validity_mask(tensordict, log_weight)
+
+    def dropout_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The KL mask :meth:`update_actor` would use on ``tensordict`` with the current parameters.
+
+        That is the trial-step mask of SPEC section 4 (or a mask already present in the input),
+        with ``on_empty`` applied; every valid sample when ``rho`` is ``None``.
+        """
+        tensordict = tensordict.clone(False)
+        with torch.enable_grad():
+            advantage, log_weight, old_dist, valid = self._old_policy(tensordict)
+            if self.dropout_threshold is None:
+                kept = valid
+            else:
+                keep = tensordict.get(self.tensor_keys.sample_dropout_mask, default=None)
+                if keep is None:
+                    keep = self._trial_step_mask(
+                        tensordict, advantage, old_dist, valid, self._actor_parameters()
+                    )
+                else:
+                    keep = self._expand_loss_mask(keep.bool(), log_weight)
+                kept = apply_on_empty(keep, valid, self.on_empty)
+        if kept is None:
+            kept = torch.ones_like(log_weight, dtype=torch.bool)
+        return kept.squeeze(-1)
+
     def update_actor(self, tensordict: TensorDictBase) -> TensorDict:
         """Perform one (SD-)TRPO update of the actor parameters in place.
 
@@ -236,29 +293,15 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             ``sample_dropout_mask`` used (shaped like the batch).
         """
         tensordict = tensordict.clone(False)
-        advantage, _ = self._advantage(tensordict)
+        advantage, log_weight, old_dist, valid = self._old_policy(tensordict)
         params = self._actor_parameters()
         old_params = flat_parameters(params)
-        with torch.no_grad():
-            log_weight, old_dist, _, _ = self._log_weight(
-                tensordict, adv_shape=advantage.shape[:-1]
-            )
-        valid = self._validity_mask(tensordict, log_weight)
 
         kept = None
         if self.dropout_threshold is not None:
             keep = tensordict.get(self.tensor_keys.sample_dropout_mask, default=None)
             if keep is None:
-                step, _, _ = self._natural_gradient_step(
-                    tensordict, advantage, old_dist, valid, None, params
-                )
-                assign_flat_parameters(params, old_params + step)
-                with torch.no_grad():
-                    _, _, trial_kl = self._policy_terms(
-                        tensordict, advantage, old_dist, valid, None
-                    )
-                assign_flat_parameters(params, old_params)
-                keep = kl_dropout_mask(trial_kl, self.rho)
+                keep = self._trial_step_mask(tensordict, advantage, old_dist, valid, params)
             else:
                 keep = self._expand_loss_mask(keep.bool(), log_weight)
             kept = apply_on_empty(keep, valid, self.on_empty)

@@ -1,0 +1,412 @@
+"""The report tool on synthetic run directories with known returns (no training)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import runpy
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from torchrl_sd.report import stats
+from torchrl_sd.report.cli import main
+from torchrl_sd.report.reference import (
+    ATARI_REFERENCE_FILE,
+    PAPER_ATARI_FILE,
+    PAPER_MUJOCO_DMC_FILE,
+    atari_reference_scores,
+    read_packaged_text,
+)
+from torchrl_sd.report.runs import find_run_dirs, load_run
+from torchrl_sd.run_files import METRIC_COLUMNS
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+# Final returns (the value every run's last 10 train_return values average to).
+FINAL = {
+    ("HalfCheetah-v5", "ppo"): [1000.0, 1100.0, 1300.0],
+    ("HalfCheetah-v5", "sd_ppo"): [1500.0, 1600.0, 1400.0],
+    ("dog-run", "ppo"): [200.0, 220.0, 240.0],
+    ("dog-run", "sd_ppo"): [150.0, 160.0, 170.0],
+}
+FAMILY = {"HalfCheetah-v5": "mujoco", "dog-run": "dmc", "ALE/Pong-v5": "atari", "Pendulum-v1": "mujoco"}
+BASELINE = {"ppo": "ppo", "sd_ppo": "ppo"}
+
+
+def write_run(
+    path: Path,
+    env: str,
+    algo: str,
+    seed: int,
+    final: float,
+    status: str | None = "completed",
+    eval_return: float | None = None,
+    metrics: str | None = None,
+) -> Path:
+    """A run directory whose final return is ``final``.
+
+    Rows: one early value far off (outside the last-10 window), ten values ``final -/+ 1`` in
+    turn (mean ``final``), then a last row without train_return (skipped by the definition).
+    """
+    path.mkdir(parents=True)
+    (path / "config.yaml").write_text(
+        f"algo:\n  name: {algo}\n  baseline: {BASELINE.get(algo, algo)}\n  delta: 0.5\n"
+        f"env:\n  name: {env}\n  family: {FAMILY[env]}\nseed: {seed}\n"
+    )
+    hydra = path / ".hydra"  # Hydra's own copy: must not count as another run
+    hydra.mkdir()
+    (hydra / "config.yaml").write_text("algo: {name: ppo}\n")
+    if metrics is not None:
+        (path / "metrics.csv").write_text(metrics)
+    else:
+        returns = [final - 5000.0] + [final + (-1.0) ** (i + 1) for i in range(10)] + [None]
+        with open(path / "metrics.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=METRIC_COLUMNS)
+            writer.writeheader()
+            for i, value in enumerate(returns):
+                row = dict.fromkeys(METRIC_COLUMNS, "")
+                row.update(
+                    iteration=i,
+                    frames=2048 * (i + 1),
+                    train_return="" if value is None else value,
+                    kept_fraction=1.0 if algo == "ppo" else 0.9,
+                    surrogate_variance=0.1 * (i + 1),
+                    ratio_max=1.2,
+                    ratio_min=0.8,
+                    ratio_mean_bias=0.01,
+                )
+                if eval_return is not None and i == len(returns) - 1:
+                    row["eval_return"] = eval_return
+                writer.writerow(row)
+    if status is not None:
+        summary = {"status": status, "algo": algo, "env": env, "seed": seed, "error": None}
+        if status == "failed":
+            summary["error"] = "RuntimeError: loss is NaN"
+        (path / "summary.json").write_text(json.dumps(summary))
+    return path
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A nested sweep: 2 envs x {ppo, sd_ppo} x 3 seeds, plus a failed, an unfinished and a corrupt
+    run."""
+    root = tmp_path_factory.mktemp("runs") / "multirun" / "2025-01-01"
+    index = 0
+    for (env, algo), finals in FINAL.items():
+        for seed, final in enumerate(finals):
+            evaluation = final + 10.0 if env == "HalfCheetah-v5" else None
+            write_run(
+                root / "12-00-00" / str(index), env, algo, seed, final, eval_return=evaluation
+            )
+            index += 1
+    write_run(root / "13-00-00" / "0", "dog-run", "sd_ppo", 3, 9999.0, status="failed")
+    write_run(root / "13-00-00" / "1", "HalfCheetah-v5", "ppo", 3, 9999.0, status=None)
+    write_run(root / "13-00-00" / "2", "dog-run", "ppo", 4, 9999.0, metrics="garbage\n\x00,1\n")
+    return root.parent
+
+
+@pytest.fixture(scope="module")
+def report(sweep: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("report")
+    assert main([str(sweep), "--out", str(out), "--reps", "1000"]) == 0
+    return out
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def result(report: Path, env: str, algo: str) -> dict[str, str]:
+    rows = read_csv(report / "results.csv")
+    return next(row for row in rows if row["env"] == env and row["algo"] == algo)
+
+
+# ----------------------------------------------------------------------------- discovery
+
+
+def test_finds_runs_at_any_depth_and_skips_hydra_dirs(sweep: Path):
+    found = find_run_dirs(sweep)
+    assert len(found) == 15
+    assert not any(".hydra" in path.parts for path in found)
+    assert find_run_dirs(found[0]) == [found[0]]  # a run directory itself
+
+
+def test_final_return_definition(tmp_path: Path):
+    run = load_run(write_run(tmp_path / "r", "dog-run", "ppo", 0, 123.0))
+    assert run.final_return == pytest.approx(123.0)
+    assert stats.final_return([None, 100.0, *range(10), None]) == pytest.approx(4.5)
+    assert stats.final_return([1.0, float("nan"), 3.0]) == 2.0
+
+
+# ----------------------------------------------------------------------------- results table
+
+
+def test_results_csv_columns(report: Path):
+    with open(report / "results.csv", newline="") as handle:
+        header = next(csv.reader(handle))
+    assert header[:8] == [
+        "env",
+        "algo",
+        "baseline",
+        "n_seeds",
+        "mean",
+        "std",
+        "n_failed",
+        "better_than_baseline",
+    ]
+    assert len(read_csv(report / "results.csv")) == 4
+
+
+@pytest.mark.parametrize(("env", "algo"), list(FINAL))
+def test_results_mean_std_by_hand(report: Path, env: str, algo: str):
+    row = result(report, env, algo)
+    finals = FINAL[(env, algo)]
+    assert int(row["n_seeds"]) == 3
+    assert float(row["mean"]) == pytest.approx(sum(finals) / 3)
+    assert float(row["std"]) == pytest.approx(statistics.stdev(finals))
+    assert row["baseline"] == "ppo"
+
+
+def test_better_of_pair_marked(report: Path):
+    assert result(report, "HalfCheetah-v5", "sd_ppo")["better_than_baseline"] == "true"
+    assert result(report, "dog-run", "sd_ppo")["better_than_baseline"] == "false"
+    assert result(report, "dog-run", "ppo")["better_than_baseline"] == ""
+    text = (report / "results.md").read_text()
+    cheetah = next(line for line in text.splitlines() if line.startswith("| HalfCheetah-v5"))
+    dog = next(line for line in text.splitlines() if line.startswith("| dog-run"))
+    # columns: env | ppo | sd_ppo; the better one is bold
+    assert cheetah.split(" | ")[1].startswith("1133 ± 153")
+    assert cheetah.split(" | ")[2].startswith("**1500 ± 100**")
+    assert dog.split(" | ")[1].startswith("**220.0 ± 20.0**")
+    assert dog.split(" | ")[2].startswith("160.0 ± 10.0")
+    assert "Final return" in text and "last 10 rows" in text
+
+
+def test_failed_unfinished_and_corrupt_runs_are_marked(report: Path):
+    assert result(report, "dog-run", "sd_ppo")["n_failed"] == "1"  # failed status
+    assert result(report, "dog-run", "ppo")["n_failed"] == "1"  # corrupt metrics.csv
+    cheetah_ppo = result(report, "HalfCheetah-v5", "ppo")
+    assert (cheetah_ppo["n_failed"], cheetah_ppo["n_unfinished"]) == ("0", "1")
+    text = (report / "results.md").read_text()
+    assert "## Runs not counted" in text
+    assert "loss is NaN" in text and "unfinished (no summary.json)" in text
+    assert "metrics.csv has no frames/train_return column" in text
+    assert "(1 failed)" in text and "(1 unfinished)" in text
+    runs = read_csv(report / "runs.csv")
+    assert len(runs) == 15 and sum(row["counted"] == "true" for row in runs) == 12
+
+
+def test_final_eval_return_table(report: Path):
+    row = result(report, "HalfCheetah-v5", "sd_ppo")
+    assert float(row["eval_mean"]) == pytest.approx(1510.0)
+    assert result(report, "dog-run", "ppo")["eval_mean"] == ""
+    assert "## Final evaluation return" in (report / "results.md").read_text()
+
+
+def test_include_unfinished(sweep: Path, tmp_path: Path):
+    assert main([str(sweep), "--out", str(tmp_path), "--reps", "10", "--no-figures"]) == 0
+    assert result(tmp_path, "HalfCheetah-v5", "ppo")["n_seeds"] == "3"
+    args = [str(sweep), "--out", str(tmp_path), "--reps", "10", "--no-figures"]
+    assert main([*args, "--include-unfinished"]) == 0
+    row = result(tmp_path, "HalfCheetah-v5", "ppo")
+    assert row["n_seeds"] == "4"
+    assert float(row["mean"]) == pytest.approx((1000 + 1100 + 1300 + 9999) / 4)
+
+
+def test_group_by_splits_columns(tmp_path: Path):
+    for seed, delta in enumerate([0.1, 0.5]):
+        run = write_run(tmp_path / "runs" / str(seed), "dog-run", "sd_ppo", seed, 10.0 * (seed + 1))
+        config = (run / "config.yaml").read_text().replace("delta: 0.5", f"delta: {delta}")
+        (run / "config.yaml").write_text(config)
+    baseline = write_run(tmp_path / "runs" / "9", "dog-run", "ppo", 0, 12.0)
+    config = (baseline / "config.yaml").read_text().replace("delta: 0.5", "delta: null")
+    (baseline / "config.yaml").write_text(config)  # no dropout: no delta, no suffix
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "10"]) == 0
+    assert "differ in algo.delta" in (out / "results.md").read_text()
+    args = [str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "10"]
+    assert main([*args, "--group-by", "algo.delta"]) == 0
+    rows = {row["algo"]: row for row in read_csv(out / "results.csv")}
+    assert set(rows) == {"ppo", "sd_ppo[delta=0.1]", "sd_ppo[delta=0.5]"}
+    assert rows["sd_ppo[delta=0.5]"]["baseline"] == "ppo"
+    assert rows["sd_ppo[delta=0.5]"]["better_than_baseline"] == "true"
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def test_iqm_by_hand():
+    # 8 values: drop the lowest 2 and the highest 2, mean of 3, 4, 5, 6
+    assert stats.iqm([7.0, 1.0, 100.0, 3.0, 5.0, 2.0, 6.0, 4.0]) == pytest.approx(4.5)
+    # 5 values: floor(5/4) = 1 dropped at each end: mean of 2, 3, 4
+    assert stats.iqm([1.0, 2.0, 3.0, 4.0, 50.0]) == pytest.approx(3.0)
+    rows = np.array([[1.0, 2.0, 3.0, 4.0], [10.0, 0.0, 0.0, 10.0]])
+    assert stats.iqm(rows, axis=-1).tolist() == [2.5, 5.0]
+
+
+def test_iqm_matches_scipy_trim_mean():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    x = np.random.default_rng(1).normal(size=23)
+    assert stats.iqm(x) == pytest.approx(scipy_stats.trim_mean(x, 0.25))
+
+
+def test_probability_of_improvement_by_hand():
+    # pairs: (1,2) 0, (1,2) 0, (2,2) .5, (2,2) .5, (3,2) 1, (3,2) 1 -> 3 / 6
+    assert stats.probability_of_improvement([1.0, 2.0, 3.0], [2.0, 2.0]) == 0.5
+    # (3,1) 1, (3,3) .5, (4,1) 1, (4,3) 1 -> 3.5 / 4
+    assert stats.probability_of_improvement([3.0, 4.0], [1.0, 3.0]) == 0.875
+    x, y = {"a": [3.0, 4.0], "b": [0.0]}, {"a": [1.0, 3.0], "b": [1.0], "c": [5.0]}
+    assert stats.average_probability_of_improvement(x, y) == pytest.approx((0.875 + 0.0) / 2)
+    estimate, low, high, n_tasks = stats.probability_of_improvement_ci(x, y, reps=2000)
+    assert (estimate, n_tasks) == (pytest.approx(0.4375), 2)
+    assert 0.0 <= low <= estimate <= high <= 0.5
+
+
+def test_stratified_bootstrap_keeps_strata():
+    scores = {"a": [0.0, 0.0, 0.0], "b": [1.0]}
+    estimate, low, high = stats.stratified_bootstrap_ci(scores, stats.AGGREGATE_STATISTICS["mean"])
+    assert (estimate, low, high) == (0.25, 0.25, 0.25)  # every replicate: 3 zeros and a one
+
+
+def aggregate(report: Path, group: str, metric: str, algo: str) -> dict[str, str]:
+    rows = read_csv(report / "aggregates.csv")
+    return next(r for r in rows if (r["group"], r["metric"], r["algo"]) == (group, metric, algo))
+
+
+def test_aggregates_by_hand(report: Path):
+    # HalfCheetah min-max over all counted runs: min 1000, max 1600
+    ppo = [(v - 1000) / 600 for v in FINAL[("HalfCheetah-v5", "ppo")]]
+    sd = [(v - 1000) / 600 for v in FINAL[("HalfCheetah-v5", "sd_ppo")]]
+    row = aggregate(report, "mujoco", "iqm", "ppo")
+    assert float(row["estimate"]) == pytest.approx(np.mean(ppo))  # 3 values: nothing trimmed
+    assert float(row["ci_low"]) <= float(row["estimate"]) <= float(row["ci_high"])
+    assert float(aggregate(report, "mujoco", "iqm", "sd_ppo")["estimate"]) == pytest.approx(
+        np.mean(sd)
+    )
+    assert row["normalisation"] == "min-max normalised per task"
+    # both tasks together: 12 scores, IQM = mean of the middle 6
+    dog = {a: [(v - 150) / 90 for v in FINAL[("dog-run", a)]] for a in ("ppo", "sd_ppo")}
+    both = aggregate(report, "mujoco+dmc", "iqm", "ppo")
+    assert float(both["estimate"]) == pytest.approx(np.mean(sorted(ppo + dog["ppo"])[1:5]))
+    # P(sd_ppo > ppo): 1 on HalfCheetah, 0 on dog-run
+    poi = [
+        r
+        for r in read_csv(report / "aggregates.csv")
+        if r["metric"] == "probability_of_improvement"
+    ]
+    by_group = {r["group"]: r for r in poi}
+    assert float(by_group["mujoco"]["estimate"]) == 1.0
+    assert float(by_group["mujoco"]["ci_low"]) == 1.0
+    assert float(by_group["dmc"]["estimate"]) == 0.0
+    assert float(by_group["all"]["estimate"]) == 0.5
+    assert by_group["all"]["baseline"] == "ppo" and by_group["all"]["algo"] == "sd_ppo"
+    assert "IQM" in (report / "aggregates.md").read_text()
+
+
+def test_aggregates_are_deterministic(sweep: Path, report: Path, tmp_path: Path):
+    assert main([str(sweep), "--out", str(tmp_path), "--reps", "1000", "--no-figures"]) == 0
+    assert (tmp_path / "aggregates.csv").read_text() == (report / "aggregates.csv").read_text()
+
+
+# ----------------------------------------------------------------------------- Atari
+
+
+def test_atari_normalisation_by_hand(tmp_path: Path):
+    _, random, human = atari_reference_scores()["pong"]
+    assert (random, human) == (-20.7, 14.6)
+    assert stats.human_normalise(0.0, random, human) == pytest.approx(20.7 / 35.3)
+    for seed, final in enumerate([10.0, 20.0]):
+        write_run(tmp_path / "runs" / str(seed), "ALE/Pong-v5", "ppo", seed, final)
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "runs"), "--out", str(out), "--reps", "50", "--no-figures"]) == 0
+    # mean score 15 -> (15 + 20.7) / (14.6 + 20.7)
+    hns = aggregate(out, "atari", "hns_mean", "ppo")
+    assert float(hns["estimate"]) == pytest.approx(35.7 / 35.3)
+    assert hns["normalisation"] == "human-normalised"
+    assert float(aggregate(out, "atari", "iqm", "ppo")["estimate"]) == pytest.approx(35.7 / 35.3)
+    assert "Atari human-normalised scores" in (out / "paper_comparison.md").read_text()
+
+
+@pytest.mark.parametrize("name", [ATARI_REFERENCE_FILE, PAPER_MUJOCO_DMC_FILE, PAPER_ATARI_FILE])
+def test_packaged_data_equals_shared_data(name: str):
+    if not (SHARED_DATA / name).exists():
+        pytest.skip("../shared/data is absent")
+    assert read_packaged_text(name) == (SHARED_DATA / name).read_text()
+
+
+# ----------------------------------------------------------------------------- outputs, CLI
+
+
+def test_figures_written(report: Path):
+    figures = report / "figures"
+    expected = [
+        "HalfCheetah-v5_returns.png",
+        "HalfCheetah-v5_diagnostics.png",
+        "dog-run_returns.png",
+        "dog-run_diagnostics.png",
+        "aggregates_mujoco.png",
+        "aggregates_all.png",
+    ]
+    for name in expected:
+        data = (figures / name).read_bytes()
+        assert data.startswith(b"\x89PNG") and len(data) > 1000, name
+
+
+def test_curve_grid_interpolation():
+    grid = np.array([0.0, 5.0, 10.0, 15.0])
+    curves = np.array(
+        [
+            stats.interpolate_on_grid([0, 10], [0.0, 10.0], grid),
+            stats.interpolate_on_grid([0, 10, 10], [2.0, 0.0, 12.0], grid),  # repeated frame
+        ]
+    )
+    mean, std, count = stats.mean_std_across(curves)
+    assert mean[:3].tolist() == [1.0, 6.0, 11.0] and np.isnan(mean[3])
+    assert std[0] == pytest.approx(np.std([0.0, 2.0], ddof=1))
+    assert count.tolist() == [2, 2, 2, 0]
+
+
+def test_paper_comparison(report: Path):
+    text = (report / "paper_comparison.md").read_text()
+    assert "10M frames" in text
+    line = next(row for row in text.splitlines() if row.startswith("| HalfCheetah-v5 | sd_ppo"))
+    assert "| 2869 |" in line  # the paper's SD-PPO HalfCheetah
+    assert "Same answer on 1 of 2" in text  # HalfCheetah agrees (SD better), dog-run does not
+
+
+def test_no_paper_comparison_for_other_envs(tmp_path: Path):
+    write_run(tmp_path / "runs" / "0", "Pendulum-v1", "ppo", 0, 1.0)
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "10"]) == 0
+    assert not (out / "paper_comparison.md").exists()
+    assert (out / "results.md").exists() and (out / "aggregates.md").exists()
+
+
+def test_default_out_is_inside_first_dir(tmp_path: Path):
+    write_run(tmp_path / "run", "dog-run", "ppo", 0, 5.0)
+    assert main([str(tmp_path / "run"), "--no-figures", "--reps", "10"]) == 0
+    assert (tmp_path / "run" / "report" / "results.md").exists()
+
+
+@pytest.mark.parametrize("kind", ["missing", "empty"])
+def test_bad_input_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture, kind: str):
+    target = tmp_path / "nothing_here"
+    if kind == "empty":
+        (target / "sub").mkdir(parents=True)
+    assert main([str(target)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("report: error:") and str(target) in err
+    assert not (target / "report").exists()
+
+
+def test_script_entry_point(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setattr(sys, "argv", ["report.py", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit) as exit_info:
+        runpy.run_path(str(REPO / "recipes" / "report.py"), run_name="__main__")
+    assert exit_info.value.code == 2

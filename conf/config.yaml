@@ -1,0 +1,36 @@
+# torchrl_sd training configuration. `python recipes/train.py` trains SD-PPO on HalfCheetah-v5
+# with the paper's settings; every value the paper sets lives in algo/ and env/.
+defaults:
+  - algo: sd_ppo
+  - env: halfcheetah
+  - logger: csv
+  - _self_
+
+seed: 0
+device: auto            # cpu | cuda | auto (cuda when available)
+total_frames: ${env.total_frames}
+num_envs: ${env.num_envs}
+threads: 1              # torch threads per run; a sweep on 2 cores wants 1 per job
+progress: true          # tqdm progress bar (frames, frames/s, recent return)
+
+eval:
+  interval_frames: ${env.eval_interval_frames}   # 0 disables evaluation
+  episodes: 5
+  max_steps: 1000
+
+checkpoint:
+  interval_iterations: 10
+resume: true            # a run directory with a checkpoint continues from it
+
+hydra:
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [progress, threads, resume]
+  run:
+    dir: runs/${slug:${env.name}}/${algo.name}/seed_${seed}
+  sweep:
+    # deterministic, so that the same sweep command resumes its runs
+    dir: multirun
+    subdir: ${hydra.job.override_dirname}

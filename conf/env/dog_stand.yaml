@@ -1,0 +1,4 @@
+defaults:
+  - dmc_base
+  - _self_
+name: dog-stand

@@ -1,0 +1,4 @@
+defaults:
+  - mujoco_base
+  - _self_
+name: Walker2d-v5

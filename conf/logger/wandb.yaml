@@ -1,0 +1,3 @@
+backend: wandb
+project: torchrl_sd
+mode: offline           # online needs network access and `wandb login`

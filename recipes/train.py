@@ -1,0 +1,297 @@
+"""Train PPO, ESPO, TRPO or their sample-dropout variants: Algorithm 1 of Lin et al.
+
+    python recipes/train.py                                   # SD-PPO on HalfCheetah-v5
+    python recipes/train.py algo=sd_espo env=walker2d seed=3
+    python recipes/train.py -m seed=0,1,2 algo=ppo,sd_ppo     # a sweep
+
+One iteration, top to bottom in ``train``: collect N frames with the current policy (lines 3-6),
+GAE advantages (line 7), K epochs of L-sample minibatches with the dropout mask computed on each
+minibatch by the loss (lines 8-12; ESPO stops early, TRPO takes one natural-gradient step), then
+log, check for non-finite values and checkpoint. Everything reusable lives in ``torchrl_sd``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives.value import GAE
+from torchrl.record.loggers import get_logger
+from tqdm import tqdm
+
+from torchrl_sd import EarlyStopOnRatioDeviation
+from torchrl_sd.agents import make_agent
+from torchrl_sd.config import ConfigError, make_loss, resolve_device, validate_config
+from torchrl_sd.envs import make_env
+from torchrl_sd.run_files import (
+    CHECKPOINT_FILE,
+    CONFIG_FILE,
+    METRIC_COLUMNS,
+    MetricsWriter,
+    atomic_torch_save,
+    read_summary,
+    write_summary,
+)
+
+OmegaConf.register_new_resolver(
+    "slug", lambda name: re.sub(r"[^A-Za-z0-9._-]+", "_", name), replace=True
+)
+
+
+class NonFiniteError(RuntimeError):
+    """A loss or a parameter stopped being finite."""
+
+
+def evaluate(cfg: DictConfig, actor: Any, train_env: Any, iteration: int) -> float:
+    """Mean return of the deterministic policy, observation statistics frozen from training."""
+    env = make_env(cfg.env.family, cfg.env.name, seed=cfg.seed + 1_000_000 + iteration, num_envs=1)
+    env.freeze_statistics_from(train_env)
+    returns = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(cfg.eval.episodes):
+            rollout = env.rollout(cfg.eval.max_steps, actor, break_when_any_done=True)
+            returns.append(rollout["next", "episode_return"][..., -1, :].mean().item())
+    return sum(returns) / len(returns)
+
+
+def check_finite(iteration: int, losses: TensorDict, module: torch.nn.Module) -> None:
+    """Raise :class:`NonFiniteError` naming the iteration and the first non-finite quantity."""
+    for key, value in losses.items():
+        if key.startswith("loss_") and not torch.isfinite(value).all():
+            raise NonFiniteError(f"iteration {iteration}: {key} is not finite ({value.item()})")
+    for name, parameter in module.named_parameters():
+        if not torch.isfinite(parameter).all():
+            raise NonFiniteError(f"iteration {iteration}: parameter {name} is not finite")
+
+
+def mean_of(outputs: list[TensorDict]) -> dict[str, float]:
+    """Each scalar entry averaged over the iteration's optimizer steps (one host sync)."""
+    stacked = torch.stack([out.select(*outputs[0].keys()) for out in outputs]).float().mean(0)
+    return {key: value.item() for key, value in stacked.items() if value.numel() == 1}
+
+
+def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
+    algo = cfg.algo
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    device = resolve_device(cfg.device)
+
+    env = make_env(
+        cfg.env.family, cfg.env.name, seed=cfg.seed, num_envs=cfg.num_envs, gamma=algo.gamma
+    )
+    actor, critic = make_agent(env)
+    actor, critic = actor.to(device), critic.to(device)
+    loss = make_loss(algo, actor, critic)
+    advantage_module = GAE(
+        gamma=algo.gamma, lmbda=algo.lmbda, value_network=critic, average_gae=False
+    )
+    is_trpo = algo.family == "trpo"
+    if is_trpo:
+        optimizer = torch.optim.Adam(critic.parameters(), lr=algo.critic_lr)
+    else:
+        optimizer = torch.optim.Adam(loss.parameters(), lr=algo.lr, eps=algo.adam_eps)
+    stopper = (
+        EarlyStopOnRatioDeviation(algo.early_stop_delta, loss_module=loss)
+        if algo.early_stop_delta is not None
+        else None
+    )
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(algo.frames_per_batch, device=device),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=algo.minibatch_size,
+    )
+    logger = make_logger(cfg, run_dir)
+
+    iteration, frames, wall_time = 0, 0, 0.0
+    checkpoint_path = run_dir / CHECKPOINT_FILE
+    if cfg.resume and checkpoint_path.exists():
+        state = torch.load(checkpoint_path, weights_only=False)
+        loss.load_state_dict(state["loss"])
+        optimizer.load_state_dict(state["optimizer"])
+        env.set_state(state["env"])
+        torch.set_rng_state(state["torch_rng"])
+        iteration, frames, wall_time = state["iteration"], state["frames"], state["wall_time"]
+        print(f"resuming {run_dir} from iteration {iteration} ({frames} frames)", file=sys.stderr)
+    metrics = MetricsWriter(run_dir, keep_iterations=iteration if iteration else None)
+
+    remaining = (cfg.total_frames // algo.frames_per_batch) * algo.frames_per_batch - frames
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=algo.frames_per_batch,
+        total_frames=max(remaining, algo.frames_per_batch),
+        device=device,
+        env_device="cpu",
+    )
+    progress = tqdm(total=cfg.total_frames, initial=frames, unit="frame", disable=not cfg.progress)
+    recent_return = math.nan
+    started = time.perf_counter() - wall_time
+    for batch in collector if remaining > 0 else ():
+        # -- Algorithm 1, lines 3-6: N frames from the current policy ----------------------
+        iteration += 1
+        frames += batch.numel()
+        if not is_trpo and algo.lr_decay == "linear":
+            for group in optimizer.param_groups:
+                group["lr"] = algo.lr * (1 - (frames - batch.numel()) / cfg.total_frames)
+
+        # -- line 7: GAE advantages on the whole batch, with the parameters that collected it
+        with torch.no_grad():
+            advantage_module(batch)
+        flat = batch.reshape(-1)
+        buffer.empty()
+        buffer.extend(flat)
+
+        # -- lines 8-12: K epochs of L-sample minibatches; the loss computes the dropout mask
+        outputs: list[TensorDict] = []
+        row: dict[str, Any] = {}
+        if is_trpo:
+            info = loss.update_actor(flat)
+            row.update(
+                kl=info["kl"].item(),
+                line_search_steps=info["line_search_steps"].item(),
+                step_accepted=float(info["step_accepted"].item()),
+                kept_fraction=info["kept_fraction"].item(),
+            )
+            for _ in range(algo.critic_steps):
+                out = loss(buffer.sample())
+                optimizer.zero_grad()
+                out["loss_critic"].backward()
+                optimizer.step()
+                outputs.append(out.detach())
+        else:
+            if stopper is not None:
+                stopper.reset()
+            for _epoch in range(algo.epochs):
+                for _ in range(algo.frames_per_batch // algo.minibatch_size):
+                    minibatch = buffer.sample()
+                    out = loss(minibatch)
+                    total = (
+                        out["loss_objective"] + out["loss_critic"] + out.get("loss_entropy", 0.0)
+                    )
+                    optimizer.zero_grad()
+                    total.backward()
+                    torch.nn.utils.clip_grad_norm_(loss.parameters(), algo.max_grad_norm)
+                    optimizer.step()
+                    outputs.append(out.detach())
+                    if stopper is not None and stopper.after_step(minibatch):
+                        break
+                if stopper is not None and stopper.stopped:
+                    break
+            if stopper is not None:
+                row["early_stop_step"] = stopper.steps
+
+        # -- log, check, checkpoint ---------------------------------------------------------
+        averages = mean_of(outputs)
+        check_finite(iteration, TensorDict(averages), loss)
+        done = batch["next", "done"]
+        episode_returns = batch["next", "episode_return"][done]
+        if episode_returns.numel():
+            recent_return = episode_returns.mean().item()
+        row = {key: averages[key] for key in averages if key in METRIC_COLUMNS} | row
+        row.update(
+            iteration=iteration,
+            frames=frames,
+            wall_time=time.perf_counter() - started,
+            train_return=episode_returns.mean().item() if episode_returns.numel() else None,
+            train_episodes=episode_returns.numel(),
+            learning_rate=optimizer.param_groups[0]["lr"],
+            optimizer_steps=len(outputs),
+        )
+        if cfg.eval.interval_frames and (
+            frames // cfg.eval.interval_frames
+            > (frames - batch.numel()) // cfg.eval.interval_frames
+            or frames >= cfg.total_frames
+        ):
+            row["eval_return"] = evaluate(cfg, actor, env, iteration)
+        metrics.write(row)
+        for key, value in row.items():
+            if value is not None and key not in ("iteration", "frames"):
+                logger.log_scalar(key, value, step=frames)
+        if iteration % cfg.checkpoint.interval_iterations == 0 or frames >= cfg.total_frames:
+            atomic_torch_save(
+                {
+                    "iteration": iteration,
+                    "frames": frames,
+                    "wall_time": row["wall_time"],
+                    "loss": loss.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "env": env.get_state(),
+                    "torch_rng": torch.get_rng_state(),
+                },
+                checkpoint_path,
+            )
+        progress.update(batch.numel())
+        progress.set_postfix(fps=f"{frames / row['wall_time']:.0f}", ret=f"{recent_return:.1f}")
+    progress.close()
+    collector.shutdown()
+    return {"iterations": iteration, "frames": frames, "wall_time": time.perf_counter() - started}
+
+
+def make_logger(cfg: DictConfig, run_dir: Path) -> Any:
+    """A TorchRL logger in the run directory (wandb offline unless told otherwise)."""
+    backend = cfg.logger.backend
+    kwargs: dict[str, Any] = {}
+    if backend == "wandb":
+        kwargs = {"project": cfg.logger.project, "offline": cfg.logger.mode == "offline"}
+    return get_logger(backend, logger_name=str(run_dir), experiment_name="logs", **kwargs)
+
+
+def final_summary(run_dir: Path) -> dict[str, Any]:
+    """Final training return (mean over the last 10 iterations with episodes) and last eval."""
+    from torchrl_sd.run_files import read_metrics
+
+    rows = read_metrics(run_dir)
+    returns = [r["train_return"] for r in rows if r["train_return"] is not None][-10:]
+    evals = [r["eval_return"] for r in rows if r["eval_return"] is not None]
+    return {
+        "final_return": sum(returns) / len(returns) if returns else None,
+        "final_eval_return": evals[-1] if evals else None,
+    }
+
+
+def discard_if_fresh(run_dir: Path) -> None:
+    """Remove a run directory that holds nothing but what Hydra wrote on startup."""
+    if run_dir.exists() and {path.name for path in run_dir.iterdir()} <= {".hydra", "train.log"}:
+        shutil.rmtree(run_dir)
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        validate_config(cfg)
+    except ConfigError as error:
+        discard_if_fresh(run_dir)
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
+    summary = read_summary(run_dir)
+    if cfg.resume and summary is not None and summary["status"] == "completed":
+        print(f"{run_dir} already completed; nothing to do", file=sys.stderr)
+        return
+    OmegaConf.save(cfg, run_dir / CONFIG_FILE, resolve=True)
+    identity = {"algo": cfg.algo.name, "env": cfg.env.name, "seed": cfg.seed}
+    try:
+        result = train(cfg, run_dir)
+    except Exception as error:
+        write_summary(
+            run_dir, {"status": "failed", **identity, "error": f"{type(error).__name__}: {error}"}
+        )
+        raise
+    write_summary(run_dir, {"status": "completed", **identity, **result, **final_summary(run_dir)})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""From a recipe configuration to checked settings and a loss module, without Hydra.
+
+The functions take any mapping with attribute access (an OmegaConf ``DictConfig`` from the
+recipes, or a ``types.SimpleNamespace``), so a user can build the same objects in their own
+pipeline. :func:`validate_config` runs before any environment is built and raises
+:class:`ConfigError` with one line naming the offending value.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.modules import ProbabilisticActor
+from torchrl.objectives import LossModule
+
+from torchrl_sd.envs import FAMILIES
+from torchrl_sd.objectives.espo import SDESPOLoss
+from torchrl_sd.objectives.ppo import SDClipPPOLoss
+from torchrl_sd.objectives.trpo import SDTRPOLoss
+
+LOSS_FAMILIES: tuple[str, ...] = ("ppo", "espo", "trpo")
+DEVICES: tuple[str, ...] = ("cpu", "cuda", "auto")
+LOGGERS: tuple[str, ...] = ("csv", "wandb", "tensorboard")
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot work; the message names it."""
+
+
+def _positive(name: str, value: Any, *, allow_none: bool = False) -> None:
+    if value is None and allow_none:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ConfigError(f"{name} must be a positive number, got {value!r}.")
+
+
+def _positive_int(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}.")
+
+
+def check_env_id(family: str, name: str) -> None:
+    """Raise :class:`ConfigError` unless ``name`` is a known task of ``family`` (no env is built)."""
+    if family not in FAMILIES:
+        raise ConfigError(f"env.family must be one of {FAMILIES}, got {family!r}.")
+    if family == "dmc":
+        from dm_control import suite
+
+        domain, _, task = name.partition("-")
+        if (domain, task) not in suite.ALL_TASKS:
+            raise ConfigError(f"env.name {name!r} is not a DeepMind Control task (domain-task).")
+        return
+    import gymnasium as gym
+
+    if family == "atari":
+        if importlib.util.find_spec("ale_py") is None:
+            raise ConfigError(
+                f"env.name {name!r} needs Atari support: pip install 'torchrl_sd[atari]'."
+            )
+        import ale_py
+
+        gym.register_envs(ale_py)
+        if name not in gym.registry:
+            raise ConfigError(f"env.name {name!r} is not an ALE game with a ROM in ale-py.")
+        return
+    if name not in gym.registry:
+        raise ConfigError(f"env.name {name!r} is not a registered Gymnasium environment.")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``"auto"`` is CUDA when available, else the CPU."""
+    if name not in DEVICES:
+        raise ConfigError(f"device must be one of {DEVICES}, got {name!r}.")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device 'cuda' was asked for but CUDA is not available.")
+    return torch.device(name)
+
+
+def validate_config(cfg: Any) -> None:
+    """Check a training configuration; raise :class:`ConfigError` at the first bad value."""
+    algo, env = cfg.algo, cfg.env
+    if algo.family not in LOSS_FAMILIES:
+        raise ConfigError(f"algo.family must be one of {LOSS_FAMILIES}, got {algo.family!r}.")
+    for name in ("frames_per_batch", "minibatch_size", "epochs"):
+        _positive_int(f"algo.{name}", algo[name])
+    _positive_int("total_frames", cfg.total_frames)
+    _positive_int("num_envs", cfg.num_envs)
+    _positive("algo.gamma", algo.gamma)
+    _positive("algo.lmbda", algo.lmbda)
+    if algo.frames_per_batch % cfg.num_envs:
+        raise ConfigError(
+            f"algo.frames_per_batch={algo.frames_per_batch} is not a multiple of num_envs={cfg.num_envs}."
+        )
+    if algo.frames_per_batch % algo.minibatch_size:
+        raise ConfigError(
+            f"algo.minibatch_size={algo.minibatch_size} does not divide "
+            f"algo.frames_per_batch={algo.frames_per_batch}."
+        )
+    if cfg.total_frames < algo.frames_per_batch:
+        raise ConfigError(
+            f"total_frames={cfg.total_frames} is below one batch (algo.frames_per_batch={algo.frames_per_batch})."
+        )
+    dropout = algo.dropout
+    if algo.family == "trpo":
+        _positive("algo.dropout.rho", dropout.rho, allow_none=True)
+        _positive("algo.max_kl", algo.max_kl)
+        _positive("algo.critic_lr", algo.critic_lr)
+        _positive_int("algo.critic_steps", algo.critic_steps)
+    else:
+        _positive("algo.dropout.delta", dropout.delta, allow_none=True)
+        _positive("algo.lr", algo.lr)
+        _positive("algo.clip_epsilon", algo.clip_epsilon)
+        if dropout.side not in ("both", "left", "right"):
+            raise ConfigError(
+                f"algo.dropout.side must be both, left or right, got {dropout.side!r}."
+            )
+        if algo.lr_decay not in ("linear", "none"):
+            raise ConfigError(f"algo.lr_decay must be linear or none, got {algo.lr_decay!r}.")
+    _positive("algo.early_stop_delta", algo.early_stop_delta, allow_none=True)
+    if dropout.on_empty not in ("keep_all", "skip"):
+        raise ConfigError(
+            f"algo.dropout.on_empty must be keep_all or skip, got {dropout.on_empty!r}."
+        )
+    if cfg.logger.backend not in LOGGERS:
+        raise ConfigError(f"logger.backend must be one of {LOGGERS}, got {cfg.logger.backend!r}.")
+    if cfg.logger.backend == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+        raise ConfigError(
+            "logger=tensorboard needs the tensorboard package: pip install tensorboard."
+        )
+    if cfg.eval.interval_frames:
+        _positive_int("eval.episodes", cfg.eval.episodes)
+    _positive_int("checkpoint.interval_iterations", cfg.checkpoint.interval_iterations)
+    resolve_device(cfg.device)
+    check_env_id(env.family, env.name)
+
+
+def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) -> LossModule:
+    """The loss of ``algo.family`` with the paper's settings from ``algo`` (see ``conf/algo``)."""
+    dropout = algo.dropout
+    if algo.family == "trpo":
+        return SDTRPOLoss(
+            actor,
+            critic,
+            rho=dropout.rho,
+            max_kl=algo.max_kl,
+            cg_iterations=algo.cg_iterations,
+            cg_damping=algo.cg_damping,
+            line_search_steps=algo.line_search_steps,
+            backtrack_coeff=algo.backtrack_coeff,
+            critic_dropout=dropout.critic_dropout,
+            on_empty=dropout.on_empty,
+            normalize_advantage=algo.normalize_advantage,
+        )
+    common = dict(
+        delta=dropout.delta,
+        side=dropout.side,
+        critic_dropout=dropout.critic_dropout,
+        on_empty=dropout.on_empty,
+        critic_coeff=algo.critic_coeff,
+        entropy_coeff=algo.entropy_coeff,
+        loss_critic_type="l2",
+        normalize_advantage=algo.normalize_advantage,
+    )
+    if algo.family == "espo":
+        return SDESPOLoss(actor, critic, **common)
+    return SDClipPPOLoss(actor, critic, clip_epsilon=algo.clip_epsilon, **common)

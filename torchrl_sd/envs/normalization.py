@@ -1,0 +1,62 @@
+"""Running statistics for observation normalisation and reward scaling (SPEC section 6)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+EPSILON = 1e-8
+
+
+class RunningMeanStd:
+    """Running mean and variance of a stream of batches (the parallel update of Chan et al.).
+
+    NumPy float64 arrays: the environment updates them every step, where small-tensor overhead
+    would dominate. The initial count is ``1e-4`` as in OpenAI baselines.
+
+    Args:
+        shape: the shape of one sample.
+
+    Examples:
+        >>> import numpy as np
+        >>> rms = RunningMeanStd(())
+        >>> rms.update(np.array([1.0, 2.0, 3.0]))
+        >>> round(float(rms.mean), 3), round(float(rms.var), 3)
+        (2.0, 0.667)
+    """
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        self.mean = np.zeros(shape)
+        self.var = np.ones(shape)
+        self.count = 1e-4
+
+    def update(self, batch: np.ndarray) -> None:
+        """Fold a batch (first dimension = samples) into the statistics."""
+        batch_count = batch.shape[0]
+        batch_mean = batch.mean(0)
+        batch_var = batch.var(0)
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        moment = self.var * self.count + batch_var * batch_count
+        self.var = (moment + delta**2 * self.count * batch_count / total) / total
+        self.count = total
+
+    def standardize(self, x: np.ndarray, clip: float | None) -> np.ndarray:
+        """``clip((x - mean) / sqrt(var + 1e-8), -clip, clip)`` as float32."""
+        y = (x - self.mean) / np.sqrt(self.var + EPSILON)
+        return (y if clip is None else np.clip(y, -clip, clip)).astype(np.float32)
+
+    def scale(self, x: np.ndarray, clip: float | None) -> np.ndarray:
+        """``clip(x / sqrt(var + 1e-8), -clip, clip)`` as float32 (no centring: reward scaling)."""
+        y = x / np.sqrt(self.var + EPSILON)
+        return (y if clip is None else np.clip(y, -clip, clip)).astype(np.float32)
+
+    def state_dict(self) -> dict[str, np.ndarray | float]:
+        """The statistics, copied."""
+        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count}
+
+    def load_state_dict(self, state: dict[str, np.ndarray | float]) -> None:
+        """Restore :meth:`state_dict`."""
+        self.mean = np.array(state["mean"], dtype=np.float64)
+        self.var = np.array(state["var"], dtype=np.float64)
+        self.count = float(state["count"])

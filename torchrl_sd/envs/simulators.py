@@ -1,0 +1,197 @@
+"""Single simulators behind one small interface, with an exact, restorable state.
+
+A simulator is one environment instance: ``reset() -> obs``, ``step(action) -> (obs, reward,
+terminated, truncated)``, and ``get_state()``/``set_state()`` that capture *everything* the next
+steps depend on (physics, RNG, time limit, frame buffers), so a run resumed from a checkpoint
+continues exactly where it was killed.
+"""
+
+from __future__ import annotations
+
+import copy
+import pickle
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class Simulator(Protocol):
+    """What :class:`~torchrl_sd.envs.SimulatorVectorEnv` needs of one environment."""
+
+    observation_shape: tuple[int, ...]
+    observation_dtype: np.dtype
+    action_shape: tuple[int, ...]
+    action_low: np.ndarray | None
+    action_high: np.ndarray | None
+    num_actions: int | None
+
+    def reset(self) -> np.ndarray: ...
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]: ...
+
+    def get_state(self) -> Any: ...
+
+    def set_state(self, state: Any) -> None: ...
+
+
+# Per wrapper class, the attributes that carry state between steps.
+_WRAPPER_STATE_ATTRIBUTES: dict[str, tuple[str, ...]] = {
+    "TimeLimit": ("_elapsed_steps",),
+    "OrderEnforcing": ("_has_reset",),
+    "AtariPreprocessing": ("obs_buffer", "lives", "game_over"),
+    "FrameStackObservation": ("obs_queue",),
+}
+
+
+class GymnasiumSimulator:
+    """A Gymnasium environment (MuJoCo or ALE) seeded once at its first reset.
+
+    Args:
+        env_id: a registered Gymnasium id, e.g. ``"HalfCheetah-v5"`` or ``"ALE/Pong-v5"``.
+        seed: the seed of the first reset (later resets continue the environment's RNG).
+        atari: apply the standard Atari preprocessing (no-op reset up to 30, frame skip 4,
+            84x84 grayscale, frame stack 4, no sticky actions).
+        **kwargs: forwarded to ``gymnasium.make``.
+    """
+
+    def __init__(self, env_id: str, seed: int, *, atari: bool = False, **kwargs: Any) -> None:
+        import gymnasium as gym
+
+        if atari:
+            import ale_py
+
+            gym.register_envs(ale_py)
+            env = gym.make(env_id, frameskip=1, repeat_action_probability=0.0, **kwargs)
+            env = gym.wrappers.AtariPreprocessing(
+                env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True
+            )
+            env = gym.wrappers.FrameStackObservation(env, 4)
+        else:
+            env = gym.make(env_id, **kwargs)
+        self.env = env
+        self._seed: int | None = seed
+        space = env.observation_space
+        self.observation_shape = tuple(space.shape)
+        self.observation_dtype = space.dtype
+        action_space = env.action_space
+        if isinstance(action_space, gym.spaces.Discrete):
+            self.num_actions = int(action_space.n)
+            self.action_shape = ()
+            self.action_low = self.action_high = None
+        else:
+            self.num_actions = None
+            self.action_shape = tuple(action_space.shape)
+            self.action_low = action_space.low.astype(np.float32)
+            self.action_high = action_space.high.astype(np.float32)
+
+    def reset(self) -> np.ndarray:
+        observation, _ = self.env.reset(seed=self._seed)
+        self._seed = None
+        return np.asarray(observation)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
+        observation, reward, terminated, truncated, _ = self.env.step(action)
+        return np.asarray(observation), float(reward), bool(terminated), bool(truncated)
+
+    def _wrappers(self) -> list[Any]:
+        chain, env = [], self.env
+        while hasattr(env, "env"):
+            chain.append(env)
+            env = env.env
+        return chain
+
+    def get_state(self) -> dict[str, Any]:
+        import mujoco
+
+        unwrapped = self.env.unwrapped
+        state: dict[str, Any] = {
+            "seed": self._seed,
+            "np_random": copy.deepcopy(unwrapped.np_random.bit_generator.state),
+            "wrappers": [
+                {name: copy.deepcopy(getattr(w, name)) for name in self._wrapper_attributes(w)}
+                for w in self._wrappers()
+            ],
+        }
+        if hasattr(unwrapped, "ale"):
+            state["ale"] = pickle.dumps(unwrapped.ale.cloneState(include_rng=True))
+        elif hasattr(unwrapped, "data"):
+            spec = mujoco.mjtState.mjSTATE_INTEGRATION
+            physics = np.empty(mujoco.mj_stateSize(unwrapped.model, spec))
+            mujoco.mj_getState(unwrapped.model, unwrapped.data, physics, spec)
+            state["mujoco"] = physics
+        else:
+            state["unwrapped"] = pickle.dumps(unwrapped)
+        return state
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        import mujoco
+
+        unwrapped = self.env.unwrapped
+        self._seed = state["seed"]
+        unwrapped.np_random.bit_generator.state = state["np_random"]
+        for wrapper, attributes in zip(self._wrappers(), state["wrappers"], strict=True):
+            for name, value in attributes.items():
+                setattr(wrapper, name, copy.deepcopy(value))
+        if "ale" in state:
+            unwrapped.ale.restoreState(pickle.loads(state["ale"]))
+        elif "mujoco" in state:
+            spec = mujoco.mjtState.mjSTATE_INTEGRATION
+            mujoco.mj_setState(unwrapped.model, unwrapped.data, state["mujoco"], spec)
+            mujoco.mj_forward(unwrapped.model, unwrapped.data)
+        else:
+            self.env.unwrapped.__dict__.update(pickle.loads(state["unwrapped"]).__dict__)
+
+    @staticmethod
+    def _wrapper_attributes(wrapper: Any) -> tuple[str, ...]:
+        return _WRAPPER_STATE_ATTRIBUTES.get(type(wrapper).__name__, ())
+
+
+class DMControlSimulator:
+    """A DeepMind Control Suite task with its observation dictionary flattened into one vector.
+
+    ``dm_control`` time limits end episodes as truncations; a zero discount is a termination.
+
+    Args:
+        domain: e.g. ``"dog"`` or ``"walker"``.
+        task: e.g. ``"run"`` or ``"walk"``.
+        seed: the task's random seed.
+    """
+
+    def __init__(self, domain: str, task: str, seed: int) -> None:
+        from dm_control import suite
+
+        self.env = suite.load(domain, task, task_kwargs={"random": seed})
+        spec = self.env.action_spec()
+        self.action_shape = tuple(spec.shape)
+        self.action_low = spec.minimum.astype(np.float32)
+        self.action_high = spec.maximum.astype(np.float32)
+        self.num_actions = None
+        size = sum(int(np.prod(s.shape)) for s in self.env.observation_spec().values())
+        self.observation_shape = (size,)
+        self.observation_dtype = np.dtype(np.float64)
+
+    @staticmethod
+    def _flatten(observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate(
+            [np.asarray(v, dtype=np.float64).ravel() for v in observation.values()]
+        )
+
+    def reset(self) -> np.ndarray:
+        return self._flatten(self.env.reset().observation)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
+        time_step = self.env.step(action)
+        last = time_step.last()
+        terminated = bool(last and time_step.discount == 0)
+        return (
+            self._flatten(time_step.observation),
+            float(time_step.reward or 0.0),
+            terminated,
+            last and not terminated,
+        )
+
+    def get_state(self) -> bytes:
+        return pickle.dumps(self.env)
+
+    def set_state(self, state: bytes) -> None:
+        self.env = pickle.loads(state)

@@ -1,0 +1,229 @@
+"""A batched TorchRL environment over in-process simulators, with the paper's normalisation inside.
+
+Observation normalisation (running mean/std, clip 10), reward scaling by the running std of the
+discounted return (clip 10) and the undiscounted episode-return bookkeeping run on whole batches
+inside the environment instead of as a chain of per-step TorchRL transforms: per-step overhead,
+not physics, limits throughput on a CPU. Their statistics are part of the agent: they are saved
+by :meth:`SimulatorVectorEnv.get_state` with the simulators' own state, frozen for evaluation
+with :meth:`SimulatorVectorEnv.freeze_statistics_from`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_sd.envs.normalization import RunningMeanStd
+from torchrl_sd.envs.simulators import Simulator
+
+RewardTransform = Literal["scale", "sign", "none"]
+
+
+class SimulatorVectorEnv(EnvBase):
+    """``num_envs`` simulators stepped together as one TorchRL env of batch size ``[num_envs]``.
+
+    Entries: ``observation`` (normalised when ``normalize_observations``), ``reward`` (scaled,
+    sign-clipped or raw), ``done``/``terminated``/``truncated``, and the raw undiscounted
+    ``episode_return`` and ``episode_length`` of the running episode (at a done step, those of
+    the episode that just ended). Partial resets follow TorchRL's ``"_reset"`` convention.
+
+    Args:
+        make_simulator: ``index -> Simulator``; each simulator seeds itself.
+        num_envs: how many simulators.
+
+    Keyword Args:
+        gamma: the discount of the return whose running std scales the reward.
+        normalize_observations: standardise observations with running statistics.
+        reward_transform: ``"scale"`` (divide by the running std of the discounted return),
+            ``"sign"`` (Atari's reward clipping) or ``"none"``.
+        clip: the clip of normalised observations and scaled rewards (10).
+        device: where the output tensors live.
+    """
+
+    def __init__(
+        self,
+        make_simulator: Callable[[int], Simulator],
+        num_envs: int = 1,
+        *,
+        gamma: float = 0.99,
+        normalize_observations: bool = True,
+        reward_transform: RewardTransform = "scale",
+        clip: float = 10.0,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.simulators: Sequence[Simulator] = [make_simulator(i) for i in range(num_envs)]
+        first = self.simulators[0]
+        self.gamma = gamma
+        self.clip = clip
+        self.normalize_observations = normalize_observations
+        self.reward_transform = reward_transform
+        self.update_statistics = True
+        self.observation_rms = RunningMeanStd(first.observation_shape)
+        self.return_rms = RunningMeanStd(())
+        self._discounted_return = np.zeros(num_envs)
+        self._episode_return = np.zeros(num_envs)
+        self._episode_length = np.zeros(num_envs, dtype=np.int64)
+        self._raw_observation: np.ndarray | None = None
+        self._resume_pending = False
+        self._make_specs(first, num_envs)
+
+    def _make_specs(self, simulator: Simulator, num_envs: int) -> None:
+        shape = (num_envs, *simulator.observation_shape)
+        if simulator.observation_dtype == np.uint8:
+            observation = Bounded(0, 255, shape=shape, dtype=torch.uint8, device=self.device)
+        else:
+            observation = Unbounded(shape=shape, dtype=torch.float32, device=self.device)
+        self.observation_spec = Composite(
+            observation=observation,
+            episode_return=Unbounded(shape=(num_envs, 1), dtype=torch.float32, device=self.device),
+            episode_length=Unbounded(shape=(num_envs, 1), dtype=torch.int64, device=self.device),
+            shape=(num_envs,),
+            device=self.device,
+        )
+        if simulator.num_actions is not None:
+            self.action_spec = OneHot(
+                simulator.num_actions, shape=(num_envs, simulator.num_actions), device=self.device
+            )
+        else:
+            self.action_spec = Bounded(
+                torch.as_tensor(simulator.action_low).expand(num_envs, *simulator.action_shape),
+                torch.as_tensor(simulator.action_high).expand(num_envs, *simulator.action_shape),
+                shape=(num_envs, *simulator.action_shape),
+                device=self.device,
+            )
+        self.reward_spec = Unbounded(shape=(num_envs, 1), device=self.device)
+        flag = Categorical(2, shape=(num_envs, 1), dtype=torch.bool, device=self.device)
+        self.done_spec = Composite(
+            done=flag,
+            terminated=flag.clone(),
+            truncated=flag.clone(),
+            shape=(num_envs,),
+            device=self.device,
+        )
+
+    # -- observations and rewards ----------------------------------------------------------
+
+    def _observation(self, raw: np.ndarray) -> torch.Tensor:
+        if self.normalize_observations:
+            raw = self.observation_rms.standardize(raw, self.clip)
+        elif raw.dtype == np.float64:
+            raw = raw.astype(np.float32)
+        return torch.from_numpy(raw).to(self.device)
+
+    def _reward(self, raw: np.ndarray, done: np.ndarray) -> np.ndarray:
+        if self.reward_transform == "sign":
+            return np.sign(raw)
+        if self.reward_transform == "none":
+            return raw
+        self._discounted_return = self._discounted_return * self.gamma + raw
+        if self.update_statistics:
+            self.return_rms.update(self._discounted_return)
+        self._discounted_return[done] = 0.0
+        return self.return_rms.scale(raw, self.clip)
+
+    def _output(
+        self, done: np.ndarray, terminated: np.ndarray, truncated: np.ndarray
+    ) -> TensorDict:
+        n = self.batch_size[0]
+        return TensorDict(
+            {
+                "observation": self._observation(self._raw_observation),
+                "episode_return": torch.from_numpy(self._episode_return.astype(np.float32)).view(
+                    n, 1
+                ),
+                "episode_length": torch.from_numpy(self._episode_length.copy()).view(n, 1),
+                "done": torch.from_numpy(done).view(n, 1),
+                "terminated": torch.from_numpy(terminated).view(n, 1),
+                "truncated": torch.from_numpy(truncated).view(n, 1),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    # -- EnvBase ----------------------------------------------------------------------------
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDict:
+        n = self.batch_size[0]
+        flags = np.zeros(n, dtype=bool)
+        if self._resume_pending:
+            # the state was restored from a checkpoint: continue the running episodes
+            self._resume_pending = False
+        else:
+            reset = None if tensordict is None else tensordict.get("_reset", None)
+            flags = np.ones(n, dtype=bool) if reset is None else reset.view(n).cpu().numpy()
+            fresh = [self.simulators[i].reset() for i in np.flatnonzero(flags)]
+            if self._raw_observation is None:
+                self._raw_observation = np.stack(fresh)
+            elif fresh:
+                self._raw_observation = self._raw_observation.copy()
+                self._raw_observation[flags] = np.stack(fresh)
+            self._episode_return[flags] = 0.0
+            self._episode_length[flags] = 0
+            if self.normalize_observations and self.update_statistics and flags.any():
+                self.observation_rms.update(self._raw_observation[flags])
+        not_done = np.zeros(n, dtype=bool)
+        return self._output(not_done, not_done, not_done)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        action = tensordict.get("action")
+        if self.simulators[0].num_actions is not None:
+            action = action.argmax(-1)
+        actions = action.detach().cpu().numpy()
+        results = [sim.step(a) for sim, a in zip(self.simulators, actions, strict=True)]
+        self._raw_observation = np.stack([r[0] for r in results])
+        raw_reward = np.array([r[1] for r in results])
+        terminated = np.array([r[2] for r in results])
+        truncated = np.array([r[3] for r in results])
+        done = terminated | truncated
+        self._episode_return += raw_reward
+        self._episode_length += 1
+        if self.normalize_observations and self.update_statistics:
+            self.observation_rms.update(self._raw_observation)
+        reward = self._reward(raw_reward, done)
+        out = self._output(done, terminated, truncated)
+        out.set("reward", torch.from_numpy(reward.astype(np.float32)).to(self.device).view(-1, 1))
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Simulators are seeded when they are made; see :func:`torchrl_sd.envs.make_env`."""
+
+    # -- state --------------------------------------------------------------------------------
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything the next steps depend on: simulators, statistics, running episodes."""
+        return {
+            "simulators": [sim.get_state() for sim in self.simulators],
+            "observation_rms": self.observation_rms.state_dict(),
+            "return_rms": self.return_rms.state_dict(),
+            "discounted_return": self._discounted_return.copy(),
+            "episode_return": self._episode_return.copy(),
+            "episode_length": self._episode_length.copy(),
+            "raw_observation": None
+            if self._raw_observation is None
+            else self._raw_observation.copy(),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`get_state`; the next reset continues the running episodes."""
+        for sim, sim_state in zip(self.simulators, state["simulators"], strict=True):
+            sim.set_state(sim_state)
+        self.observation_rms.load_state_dict(state["observation_rms"])
+        self.return_rms.load_state_dict(state["return_rms"])
+        self._discounted_return = state["discounted_return"].copy()
+        self._episode_return = state["episode_return"].copy()
+        self._episode_length = state["episode_length"].copy()
+        self._raw_observation = state["raw_observation"]
+        self._resume_pending = self._raw_observation is not None
+
+    def freeze_statistics_from(self, other: SimulatorVectorEnv) -> None:
+        """Use ``other``'s normalisation statistics, frozen (for evaluation)."""
+        self.observation_rms.load_state_dict(other.observation_rms.state_dict())
+        self.return_rms.load_state_dict(other.return_rms.state_dict())
+        self.update_statistics = False

@@ -1,6 +1,9 @@
 """Sphinx configuration of the torchrl_sd documentation."""
 
+import inspect
 from importlib.metadata import version as _version
+
+import torchrl_sd
 
 project = "torchrl_sd"
 author = "torchrl_sd developers"
@@ -25,7 +28,25 @@ napoleon_use_rtype = False
 
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"
-autodoc_default_options = {"members": True, "show-inheritance": True}
+autodoc_typehints_description_target = "documented_params"
+# Document what the classes add (their own members and those of the sample-dropout mixin), not
+# what they inherit from TorchRL and torch.
+_LIBRARY_BASES = [
+    "ClipPPOLoss",
+    "PPOLoss",
+    "LossModule",
+    "TensorDictModuleBase",
+    "Module",
+    "Transform",
+    "TrainerHookBase",
+    "object",
+]
+autodoc_default_options = {
+    "members": True,
+    "show-inheritance": True,
+    "inherited-members": ",".join(_LIBRARY_BASES),
+    "exclude-members": "default_keys",
+}
 
 # $...$ and $$...$$ math in the Markdown pages, ::: fences for admonitions
 myst_enable_extensions = ["dollarmath", "colon_fence"]
@@ -35,5 +56,42 @@ html_theme = "alabaster"
 html_theme_options = {
     "description": "Sample dropout for PPO, ESPO and TRPO as TorchRL components",
     "fixed_sidebar": True,
+    "page_width": "1240px",  # room for the wide tables of the theory page
+    "sidebar_width": "220px",
+    "body_max_width": "none",
 }
-html_static_path: list[str] = []
+html_static_path = ["_static"]
+
+
+def _class_signature(app, what, name, obj, options, signature, return_annotation):
+    """Show a class's ``__init__`` signature.
+
+    TorchRL's ``LossModule.__new__(cls, *args, **kwargs)`` would otherwise be shown for the losses.
+    """
+    if what != "class" or not name.startswith("torchrl_sd."):
+        return None
+    sig = inspect.signature(obj)
+    params = [p.replace(annotation=inspect.Parameter.empty) for p in sig.parameters.values()]
+    return str(sig.replace(parameters=params, return_annotation=inspect.Signature.empty)), None
+
+
+def _resolve_top_level_name(app, env, node, contnode):
+    """Resolve ``torchrl_sd.X`` (how the docstrings name things) to ``torchrl_sd.<module>.X``."""
+    if node.get("refdomain") != "py":
+        return None
+    package, _, rest = node["reftarget"].partition(".")
+    if package != "torchrl_sd" or not rest:
+        return None
+    name, _, member = rest.partition(".")
+    module = getattr(getattr(torchrl_sd, name, None), "__module__", "torchrl_sd")
+    if module == "torchrl_sd":
+        return None
+    target = ".".join(part for part in (module, name, member) if part)
+    return env.get_domain("py").resolve_xref(
+        env, node["refdoc"], app.builder, node["reftype"], target, node, contnode
+    )
+
+
+def setup(app):
+    app.connect("autodoc-process-signature", _class_signature)
+    app.connect("missing-reference", _resolve_top_level_name)

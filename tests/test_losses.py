@@ -233,9 +233,10 @@ def test_every_sample_dropped_skip_gives_exact_zero(loss_class):
     out = loss(batch)
     assert out["loss_objective"].item() == 0.0
     assert out["loss_critic"].item() == 0.0
+    assert out["loss_entropy"].item() == 0.0, "the default entropy_coeff is 0.01"
     assert out["kept_fraction"].item() == 0.0
     modules = torch.nn.ModuleList([actor, critic])
-    for g in grads(out["loss_objective"] + out["loss_critic"], modules):
+    for g in grads(out["loss_objective"] + out["loss_critic"] + out["loss_entropy"], modules):
         assert torch.equal(g, torch.zeros_like(g))
     for key, value in out.items():
         if key not in ("ratio_max", "ratio_min"):  # +-inf over an empty set, by definition

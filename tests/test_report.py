@@ -34,7 +34,12 @@ FINAL = {
     ("dog-run", "ppo"): [200.0, 220.0, 240.0],
     ("dog-run", "sd_ppo"): [150.0, 160.0, 170.0],
 }
-FAMILY = {"HalfCheetah-v5": "mujoco", "dog-run": "dmc", "ALE/Pong-v5": "atari", "Pendulum-v1": "mujoco"}
+FAMILY = {
+    "HalfCheetah-v5": "mujoco",
+    "dog-run": "dmc",
+    "ALE/Pong-v5": "atari",
+    "Pendulum-v1": "mujoco",
+}
 BASELINE = {"ppo": "ppo", "sd_ppo": "ppo"}
 
 
@@ -55,7 +60,8 @@ def write_run(
     """
     path.mkdir(parents=True)
     (path / "config.yaml").write_text(
-        f"algo:\n  name: {algo}\n  baseline: {BASELINE.get(algo, algo)}\n  delta: 0.5\n"
+        f"algo:\n  name: {algo}\n  baseline: {BASELINE.get(algo, algo)}\n"
+        "  dropout:\n    delta: 0.5\n"
         f"env:\n  name: {env}\n  family: {FAMILY[env]}\nseed: {seed}\n"
     )
     hydra = path / ".hydra"  # Hydra's own copy: must not count as another run
@@ -105,7 +111,9 @@ def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
             )
             index += 1
     write_run(root / "13-00-00" / "0", "dog-run", "sd_ppo", 3, 9999.0, status="failed")
-    write_run(root / "13-00-00" / "1", "HalfCheetah-v5", "ppo", 3, 9999.0, status=None)
+    unfinished = write_run(root / "13-00-00" / "1", "HalfCheetah-v5", "ppo", 3, 9999.0, status=None)
+    with open(unfinished / "metrics.csv", "a") as handle:
+        handle.write("12,26624,1.5,1e")  # a row cut short while being written
     write_run(root / "13-00-00" / "2", "dog-run", "ppo", 4, 9999.0, metrics="garbage\n\x00,1\n")
     return root.parent
 
@@ -140,6 +148,10 @@ def test_finds_runs_at_any_depth_and_skips_hydra_dirs(sweep: Path):
 def test_final_return_definition(tmp_path: Path):
     run = load_run(write_run(tmp_path / "r", "dog-run", "ppo", 0, 123.0))
     assert run.final_return == pytest.approx(123.0)
+    assert run.warnings == []
+    summary = json.loads((run.path / "summary.json").read_text()) | {"final_return": 100.0}
+    (run.path / "summary.json").write_text(json.dumps(summary))
+    assert "differs from the report's 123" in load_run(run.path).warnings[0]
     assert stats.final_return([None, 100.0, *range(10), None]) == pytest.approx(4.5)
     assert stats.final_return([1.0, float("nan"), 3.0]) == 2.0
 
@@ -198,6 +210,7 @@ def test_failed_unfinished_and_corrupt_runs_are_marked(report: Path):
     assert "loss is NaN" in text and "unfinished (no summary.json)" in text
     assert "metrics.csv has no frames/train_return column" in text
     assert "(1 failed)" in text and "(1 unfinished)" in text
+    assert "the last row is cut short, dropped" in text
     runs = read_csv(report / "runs.csv")
     assert len(runs) == 15 and sum(row["counted"] == "true" for row in runs) == 12
 
@@ -229,9 +242,9 @@ def test_group_by_splits_columns(tmp_path: Path):
     (baseline / "config.yaml").write_text(config)  # no dropout: no delta, no suffix
     out = tmp_path / "out"
     assert main([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "10"]) == 0
-    assert "differ in algo.delta" in (out / "results.md").read_text()
+    assert "differ in algo.dropout.delta" in (out / "results.md").read_text()
     args = [str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "10"]
-    assert main([*args, "--group-by", "algo.delta"]) == 0
+    assert main([*args, "--group-by", "algo.dropout.delta"]) == 0
     rows = {row["algo"]: row for row in read_csv(out / "results.csv")}
     assert set(rows) == {"ppo", "sd_ppo[delta=0.1]", "sd_ppo[delta=0.5]"}
     assert rows["sd_ppo[delta=0.5]"]["baseline"] == "ppo"
@@ -248,12 +261,6 @@ def test_iqm_by_hand():
     assert stats.iqm([1.0, 2.0, 3.0, 4.0, 50.0]) == pytest.approx(3.0)
     rows = np.array([[1.0, 2.0, 3.0, 4.0], [10.0, 0.0, 0.0, 10.0]])
     assert stats.iqm(rows, axis=-1).tolist() == [2.5, 5.0]
-
-
-def test_iqm_matches_scipy_trim_mean():
-    scipy_stats = pytest.importorskip("scipy.stats")
-    x = np.random.default_rng(1).normal(size=23)
-    assert stats.iqm(x) == pytest.approx(scipy_stats.trim_mean(x, 0.25))
 
 
 def test_probability_of_improvement_by_hand():

@@ -1,37 +1,41 @@
-"""Sample dropout for deep policy optimization, as native TorchRL components."""
+"""Sample dropout for deep policy optimization, as native TorchRL components.
 
-from torchrl_sd.hooks import EarlyStopOnRatioDeviation
-from torchrl_sd.masks import apply_on_empty, kl_dropout_mask, ratio_dropout_mask
-from torchrl_sd.natural_gradient import conjugate_gradient
-from torchrl_sd.objectives.espo import SDESPOLoss
-from torchrl_sd.objectives.ppo import SDClipPPOLoss
-from torchrl_sd.objectives.trpo import SDTRPOLoss
-from torchrl_sd.stats import (
-    effective_sample_size,
-    masked_max,
-    masked_mean,
-    masked_min,
-    masked_standardize,
-    masked_variance,
-    per_sample_kl,
-)
-from torchrl_sd.transforms import SampleDropoutTransform
+The public names are imported lazily (PEP 562), so that ``torchrl_sd.report`` and the other
+torch-free parts start without importing torch and TorchRL.
+"""
 
-__all__ = [
-    "EarlyStopOnRatioDeviation",
-    "SDTRPOLoss",
-    "SampleDropoutTransform",
-    "SDClipPPOLoss",
-    "SDESPOLoss",
-    "apply_on_empty",
-    "conjugate_gradient",
-    "effective_sample_size",
-    "kl_dropout_mask",
-    "masked_max",
-    "masked_mean",
-    "masked_min",
-    "masked_standardize",
-    "masked_variance",
-    "per_sample_kl",
-    "ratio_dropout_mask",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS: dict[str, str] = {
+    "SDClipPPOLoss": "torchrl_sd.objectives.ppo",
+    "SDESPOLoss": "torchrl_sd.objectives.espo",
+    "SDTRPOLoss": "torchrl_sd.objectives.trpo",
+    "EarlyStopOnRatioDeviation": "torchrl_sd.hooks",
+    "SampleDropoutTransform": "torchrl_sd.transforms",
+    "apply_on_empty": "torchrl_sd.masks",
+    "kl_dropout_mask": "torchrl_sd.masks",
+    "ratio_dropout_mask": "torchrl_sd.masks",
+    "conjugate_gradient": "torchrl_sd.natural_gradient",
+    "effective_sample_size": "torchrl_sd.stats",
+    "masked_max": "torchrl_sd.stats",
+    "masked_mean": "torchrl_sd.stats",
+    "masked_min": "torchrl_sd.stats",
+    "masked_standardize": "torchrl_sd.stats",
+    "masked_variance": "torchrl_sd.stats",
+    "per_sample_kl": "torchrl_sd.stats",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'torchrl_sd' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)
+
+
+def __dir__() -> list[str]:
+    return __all__

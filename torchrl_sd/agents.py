@@ -1,4 +1,4 @@
-"""The paper's networks (SPEC section 6), as TorchRL actor and critic modules."""
+"""The paper's networks (see docs/theory.md), as TorchRL actor and critic modules."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""ESPO's early stop on the ratio deviation (SPEC section 3), for plain loops and TorchRL trainers."""
+"""ESPO's early stop on the ratio deviation (see docs/theory.md), for plain loops and TorchRL trainers."""
 
 from __future__ import annotations
 

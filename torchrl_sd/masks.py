@@ -1,4 +1,4 @@
-"""Dropout indicators of sample dropout (SPEC section 1).
+"""Dropout indicators of sample dropout (see docs/theory.md).
 
 Each function is pure and returns a boolean tensor of the shape of its input: ``True`` marks a
 sample that is *kept* in the objective. The masks are computed without gradient (the paper's

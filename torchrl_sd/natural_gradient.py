@@ -1,4 +1,4 @@
-"""The pieces of TRPO's natural-gradient step (SPEC section 4), as small pure functions."""
+"""The pieces of TRPO's natural-gradient step (see docs/theory.md), as small pure functions."""
 
 from __future__ import annotations
 

@@ -26,7 +26,7 @@ SUMMARY_FILE = "summary.json"
 CHECKPOINT_FILE = "checkpoints/last.pt"
 
 #: Columns of ``metrics.csv``, in order. Diagnostics are averaged over the iteration's
-#: optimizer steps (SPEC section 5); returns are undiscounted episode returns.
+#: optimizer steps (see docs/theory.md); returns are undiscounted episode returns.
 METRIC_COLUMNS: tuple[str, ...] = (
     "iteration",
     "frames",

@@ -1,7 +1,7 @@
-"""Masked statistics and divergences used by the sample-dropout losses (SPEC sections 2 and 5).
+"""Masked statistics and divergences used by the sample-dropout losses (see docs/theory.md).
 
 Every reduction over samples in this package goes through :func:`masked_mean`, which is the
-SPEC's ``sum(m * x) / max(sum(m), 1)``. A ``mask`` of ``None`` means "every sample". Masked-out
+paper's ``sum(m * x) / max(sum(m), 1)``. A ``mask`` of ``None`` means "every sample". Masked-out
 positions are *selected away* (``torch.where``), never multiplied by zero, so a non-finite value
 in a dropped sample cannot leak into the result or its gradient.
 """

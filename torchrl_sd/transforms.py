@@ -17,11 +17,11 @@ class SampleDropoutTransform(Transform):
     As a replay-buffer transform it computes the mask when a minibatch is sampled, that is with
     the parameters before the step taken on it, and the loss then uses the mask it finds instead
     of recomputing it. The mask is the one the loss would compute itself
-    (:meth:`~torchrl_sd.SDClipPPOLoss.dropout_mask`): ratio based for
-    :class:`~torchrl_sd.SDClipPPOLoss` and :class:`~torchrl_sd.SDESPOLoss`, KL based (with the
-    ``(r - 1) - log r`` estimator against the behaviour policy) for
-    :class:`~torchrl_sd.SDTRPOLoss`. It does not depend on train or eval mode: replay buffers put
-    their transforms in eval mode.
+    (:meth:`~torchrl_sd.SDClipPPOLoss.dropout_mask`): the ratio mask for
+    :class:`~torchrl_sd.SDClipPPOLoss` and :class:`~torchrl_sd.SDESPOLoss`, the trial-step KL
+    mask of :meth:`~torchrl_sd.SDTRPOLoss.update_actor` for :class:`~torchrl_sd.SDTRPOLoss`
+    (which costs one natural-gradient step). It does not depend on train or eval
+    mode: replay buffers put their transforms in eval mode.
 
     Args:
         loss_module: the sample-dropout loss whose policy, keys and threshold are used. It is

@@ -31,7 +31,7 @@ def make_env(
     gamma: float = 0.99,
     device: torch.device | str = "cpu",
 ) -> SimulatorVectorEnv:
-    """The training environment of the paper's settings (SPEC section 6).
+    """The training environment of the paper's settings (see docs/theory.md).
 
     Continuous control: observations standardised with running statistics and clipped at 10,
     rewards divided by the running std of the discounted return and clipped at 10. Atari: the

@@ -1,4 +1,4 @@
-"""Running statistics for observation normalisation and reward scaling (SPEC section 6)."""
+"""Running statistics for observation normalisation and reward scaling (see docs/theory.md)."""
 
 from __future__ import annotations
 

@@ -61,13 +61,20 @@ class GymnasiumSimulator:
             import ale_py
 
             gym.register_envs(ale_py)
-            env = gym.make(env_id, frameskip=1, repeat_action_probability=0.0, **kwargs)
+            env = gym.make(
+                env_id,
+                frameskip=1,
+                repeat_action_probability=0.0,
+                disable_env_checker=True,
+                **kwargs,
+            )
             env = gym.wrappers.AtariPreprocessing(
                 env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True
             )
             env = gym.wrappers.FrameStackObservation(env, 4)
         else:
-            env = gym.make(env_id, **kwargs)
+            # the passive checker costs time every step and its state is not worth restoring
+            env = gym.make(env_id, disable_env_checker=True, **kwargs)
         self.env = env
         self._seed: int | None = seed
         space = env.observation_space

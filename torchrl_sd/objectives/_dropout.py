@@ -1,7 +1,7 @@
 """What the three sample-dropout losses share: the mask, the masked reductions, the diagnostics.
 
-The forward pass here is TorchRL's PPO forward with the dropout mask threaded through it (SPEC
-sections 1, 2 and 5). It composes the parent loss's own building blocks (``_log_weight``,
+The forward pass here is TorchRL's PPO forward with the dropout mask threaded through it (see
+docs/theory.md). It composes the parent loss's own building blocks (``_log_weight``,
 ``loss_critic``, ``_get_entropy``, ``_reduce_loss``, the value estimator) and differs from it only
 in what the paper changes: which samples the objective, the critic loss and the advantage
 statistics are taken over.
@@ -177,7 +177,7 @@ class SampleDropoutLossMixin:
     def _standardize_advantage(
         self, advantage: torch.Tensor, tensordict: TensorDictBase
     ) -> torch.Tensor:
-        """Standardise over the kept samples when dropout is on (SPEC 2, **[release]**)."""
+        """Standardise over the kept samples when dropout is on (as in the authors' release)."""
         keep = tensordict.get(self.tensor_keys.sample_dropout_mask, default=None)
         if self.dropout_threshold is None or keep is None:
             return super()._standardize_advantage(advantage, tensordict)
@@ -218,7 +218,7 @@ class SampleDropoutLossMixin:
     def _ratio_diagnostics(
         log_weight: torch.Tensor, valid: torch.Tensor | None, kept: torch.Tensor | None
     ) -> dict[str, torch.Tensor]:
-        """SPEC section 5 ratio statistics: range over kept samples, bias and deviation over all."""
+        """The ratio diagnostics: range over kept samples, bias and deviation over all."""
         ratio = log_weight.detach().exp()
         kept = valid if kept is None else kept
         valid_count = mask_count(ratio, valid)
@@ -258,7 +258,7 @@ class SampleDropoutLossMixin:
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The losses over the kept samples and the SPEC section 5 diagnostics."""
+        """The losses over the kept samples and the diagnostics listed in docs/theory.md."""
         tensordict = tensordict.clone(False)
         self._check_input_keys(tensordict)
         advantage, update_norm = self._advantage(tensordict)
@@ -293,10 +293,11 @@ class SampleDropoutLossMixin:
             else:
                 total_entropy = entropy
             td_out.set("entropy", masked_mean(total_entropy.detach(), valid))
-            td_out.set(
-                "loss_entropy",
-                self._reduce_kept(self._weighted_loss_entropy(entropy), tensordict, None),
-            )
+            loss_entropy = self._reduce_kept(self._weighted_loss_entropy(entropy), tensordict, None)
+            if kept is not None and self.on_empty == "skip":
+                # a minibatch that keeps nothing contributes nothing, entropy bonus included
+                loss_entropy = torch.where(kept.any(), loss_entropy, torch.zeros_like(loss_entropy))
+            td_out.set("loss_entropy", loss_entropy)
         if self._has_critic:
             critic_kept = kept if self.critic_dropout else None
             self._sanitize_value_target(tensordict, valid if critic_kept is None else critic_kept)

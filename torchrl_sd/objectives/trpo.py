@@ -37,7 +37,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         \qquad m_i = 1[KL(\pi_{old}(\cdot|s_i) \| \pi_{\tilde\theta}(\cdot|s_i)) < \rho]
 
     where :math:`\tilde\theta` is the full natural-gradient step computed on every sample
-    (SPEC section 4: step on all samples, per-sample KL to that trial policy, mask, then the
+    (docs/theory.md: step on all samples, per-sample KL to that trial policy, mask, then the
     masked gradient, conjugate gradient again and the line search on the masked surrogate; the
     authors' release computed this mask but never applied it). The step is found by
     ``cg_iterations`` of conjugate gradient on Fisher-vector products of the mean KL (plus
@@ -227,7 +227,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         valid: torch.Tensor | None,
         params: list[torch.Tensor],
     ) -> torch.Tensor:
-        """SPEC 4 steps (1)-(3): ``KL(pi_old || pi_trial) < rho`` after the full step on all samples.
+        """Steps (1)-(3) of SD-TRPO: ``KL(pi_old || pi_trial) < rho`` after the full step on all samples.
 
         The parameters are restored before returning.
         """
@@ -255,7 +255,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
     def dropout_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The KL mask :meth:`update_actor` would use on ``tensordict`` with the current parameters.
 
-        That is the trial-step mask of SPEC section 4 (or a mask already present in the input),
+        That is the trial-step mask of SD-TRPO (or a mask already present in the input),
         with ``on_empty`` applied; every valid sample when ``rho`` is ``None``.
         """
         tensordict = tensordict.clone(False)

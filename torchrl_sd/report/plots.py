@@ -1,0 +1,243 @@
+"""PNG figures of the report (matplotlib, drawn without pyplot on the Agg canvas).
+
+Per environment: the training curves (return vs frames) and the sample-dropout diagnostics over
+frames (SPEC section 5); per group of tasks: the aggregate intervals. Curves across seeds are
+interpolated onto a common frame grid, then averaged; the band is ± one sample std across seeds.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from torchrl_sd.report import stats
+from torchrl_sd.report.tables import Cells
+
+#: Points of the common frame grid of an environment.
+GRID_POINTS = 200
+
+#: Diagnostic panels: title, metrics column(s), transform, y-scale.
+DIAGNOSTICS: tuple[tuple[str, tuple[str, ...], str, str], ...] = (
+    ("surrogate variance", ("surrogate_variance",), "identity", "log"),
+    ("log ratio range (max solid, min dashed)", ("ratio_max", "ratio_min"), "log", "linear"),
+    ("ratio mean bias  mean(r) - 1", ("ratio_mean_bias",), "identity", "linear"),
+    ("kept fraction", ("kept_fraction",), "identity", "linear"),
+    ("early stop step (ESPO)", ("early_stop_step",), "identity", "linear"),
+)
+
+
+def slug(name: str) -> str:
+    """A file-name-safe version of an environment name.
+
+    >>> slug("ALE/Pong-v5")
+    'ALE_Pong-v5'
+    """
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_")
+
+
+def _figure(width: float, height: float, layout: str | None = None) -> Any:
+    from matplotlib.figure import Figure
+
+    # by default a fixed layout (set by _space): constrained layout doubles the drawing time
+    return Figure(figsize=(width, height), dpi=100, layout=layout)
+
+
+def _space(fig: Any, nrows: int, title: bool = True) -> None:
+    width, height = fig.get_size_inches()
+    fig.subplots_adjust(
+        left=0.8 / width,
+        right=1 - 0.15 / width,
+        bottom=0.5 / height,
+        top=1 - (0.6 if title else 0.35) / height,
+        wspace=0.3,
+        hspace=0.5 if nrows > 1 else 0.2,
+    )
+
+
+def _colors(labels: list[str]) -> dict[str, Any]:
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10" if len(labels) <= 10 else "tab20"]
+    return {label: cmap(i % cmap.N) for i, label in enumerate(labels)}
+
+
+def frame_grid(
+    cells: Cells, env: str, column: str = "train_return", points: int = GRID_POINTS
+) -> np.ndarray:
+    """The common frame grid of the curves of ``column`` on ``env``.
+
+    The distinct frames at which the counted runs of ``env`` logged ``column`` when there are at
+    most ``points`` of them (such as the evaluations), else ``points`` evenly spaced frames from
+    the first to the last of them.
+    """
+    logged = [
+        run.column("frames")[np.isfinite(run.column("frames")) & np.isfinite(run.column(column))]
+        for label in cells.labels
+        if (cell := cells.get(env, label))
+        for run in cell.counted
+    ]
+    frames = np.unique(np.concatenate(logged)) if logged else np.array([])
+    if len(frames) <= points:
+        return frames.astype(float)
+    return np.linspace(frames[0], frames[-1], points)
+
+
+def seed_curves(
+    runs: list, column: str, grid: np.ndarray, transform: str = "identity"
+) -> np.ndarray:
+    """``(n_runs, len(grid))``: each run's ``column`` over frames, interpolated onto ``grid``."""
+    curves = []
+    for run in runs:
+        values = run.column(column)
+        if transform == "log":
+            with np.errstate(divide="ignore", invalid="ignore"):
+                values = np.where(values > 0, np.log(np.where(values > 0, values, 1.0)), np.nan)
+        curves.append(stats.interpolate_on_grid(run.column("frames"), values, grid))
+    return np.array(curves).reshape(len(curves), len(grid))
+
+
+def _draw(
+    ax: Any,
+    grid: np.ndarray,
+    curves: np.ndarray,
+    color: Any,
+    label: str | None,
+    band: bool = True,
+    **kw: Any,
+) -> bool:
+    if curves.size == 0 or not np.isfinite(curves).any():
+        return False
+    mean, std, _ = stats.mean_std_across(curves)
+    marker = "o" if np.isfinite(mean).sum() < 2 else None  # a single point (e.g. one evaluation)
+    ax.plot(grid, mean, color=color, label=label, linewidth=1.5, marker=marker, **kw)
+    if band and np.isfinite(std).any():
+        ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+    return True
+
+
+def _env_labels(cells: Cells, env: str) -> list[str]:
+    return [label for label in cells.labels if (c := cells.get(env, label)) and c.counted]
+
+
+def plot_returns(cells: Cells, env: str, path: Path) -> bool:
+    """Training return (and evaluation return, if logged) vs frames, per algorithm."""
+    labels = _env_labels(cells, env)
+    grids = {column: frame_grid(cells, env, column) for column in ("train_return", "eval_return")}
+    columns = [column for column, grid in grids.items() if grid.size]
+    if not labels or "train_return" not in columns:
+        return False
+    colors = _colors(cells.labels)
+    fig = _figure(6.0 * len(columns), 4.0)
+    axes = fig.subplots(1, len(columns), squeeze=False)[0]
+    for ax, column in zip(axes, columns, strict=True):
+        grid = grids[column]
+        for label in labels:
+            curves = seed_curves(cells.get(env, label).counted, column, grid)
+            _draw(ax, grid, curves, colors[label], label)
+        ax.set_xlabel("frames")
+        ax.set_ylabel(column.replace("_", " "))
+        ax.set_title(f"{env}: {column.replace('_', ' ')} (mean ± std over seeds)", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    _space(fig, 1, title=False)
+    fig.savefig(path)
+    return True
+
+
+def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
+    """The diagnostics over frames, one panel each (panels without data are left out)."""
+    labels = _env_labels(cells, env)
+    colors = _colors(cells.labels)
+    panels = []
+    for title, columns, transform, scale in DIAGNOSTICS:
+        lines = []
+        for index, column in enumerate(columns):
+            grid = frame_grid(cells, env, column)
+            for label in labels:
+                curves = seed_curves(cells.get(env, label).counted, column, grid, transform)
+                if np.isfinite(curves).any():
+                    lines.append((label, index, grid, curves))
+        if lines:
+            panels.append((title, scale, lines))
+    if not panels:
+        return False
+    ncols = min(3, len(panels))
+    nrows = -(-len(panels) // ncols)
+    fig = _figure(4.5 * ncols, 3.3 * nrows)
+    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    for ax, (title, scale, lines) in zip(axes, panels, strict=False):
+        low = min(np.nanmin(c) for *_, c in lines)
+        high = max(np.nanmax(c) for *_, c in lines)
+        log = scale == "log" and low > 0 and high / low > 10  # log scale when it spans a decade
+        for label, index, grid, curves in lines:
+            style = "-" if index == 0 else "--"
+            name = label if index == 0 else None
+            # a ± std band reaches below 0 on a log axis: none there
+            _draw(ax, grid, curves, colors[label], name, band=not log, linestyle=style)
+        if log:
+            ax.set_yscale("log")
+            title += " (log scale, no band)"
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("frames")
+        ax.grid(alpha=0.3)
+    # one legend for all panels: in the first empty slot, else in the first panel
+    handles, names = axes[0].get_legend_handles_labels()
+    for ax in axes[len(panels) :]:
+        ax.set_axis_off()
+    if len(panels) < len(axes):
+        axes[len(panels)].legend(handles, names, loc="center", fontsize=9, frameon=False)
+    else:
+        axes[0].legend(handles, names, fontsize=7)
+    fig.suptitle(f"{env}: diagnostics (mean ± std over seeds)", fontsize=10)
+    _space(fig, nrows)
+    fig.savefig(path)
+    return True
+
+
+def plot_aggregates(rows: list[dict[str, Any]], group: str, path: Path) -> bool:
+    """IQM intervals per algorithm and probability-of-improvement intervals per pair."""
+    iqm = [r for r in rows if r["group"] == group and r["metric"] == "iqm"]
+    poi = [r for r in rows if r["group"] == group and r["metric"] == "probability_of_improvement"]
+    panels = [p for p in (("IQM (normalised)", iqm), ("P(X > Y)", poi)) if p[1]]
+    if not panels:
+        return False
+    height = 1.0 + 0.4 * max(len(p[1]) for p in panels)
+    fig = _figure(5.0 * len(panels), height, layout="constrained")  # fits the tick labels
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    for ax, (title, panel_rows) in zip(axes, panels, strict=True):
+        names = [
+            r["algo"] if r["metric"] == "iqm" else f"{r['algo']} > {r['baseline']}"
+            for r in panel_rows
+        ]
+        y = np.arange(len(panel_rows))
+        estimate = np.array([r["estimate"] for r in panel_rows])
+        low = np.array([r["ci_low"] for r in panel_rows])
+        high = np.array([r["ci_high"] for r in panel_rows])
+        ax.errorbar(estimate, y, xerr=[estimate - low, high - estimate], fmt="o", capsize=3)
+        ax.set_yticks(y, names, fontsize=8)
+        ax.invert_yaxis()
+        if title.startswith("P("):
+            ax.axvline(0.5, color="grey", linestyle=":")
+        ax.set_title(f"{group}: {title}, 95% CI", fontsize=9)
+        ax.grid(alpha=0.3, axis="x")
+    fig.savefig(path)
+    return True
+
+
+def write_figures(cells: Cells, aggregate: list[dict[str, Any]], out: Path) -> list[Path]:
+    """All figures into ``out``; returns the files written."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for env in cells.envs:
+        for kind, plot in (("returns", plot_returns), ("diagnostics", plot_diagnostics)):
+            path = out / f"{slug(env)}_{kind}.png"
+            if plot(cells, env, path):
+                written.append(path)
+    for group in dict.fromkeys(r["group"] for r in aggregate):
+        path = out / f"aggregates_{slug(group)}.png"
+        if plot_aggregates(aggregate, group, path):
+            written.append(path)
+    return written

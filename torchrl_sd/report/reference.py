@@ -1,0 +1,104 @@
+"""Reference data carried inside the package: Atari random/human scores and the paper's tables.
+
+The CSV files next to this module are copies of ``shared/data`` (a test checks they are equal), so
+the report works outside the project checkout.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+from functools import cache
+from importlib import resources
+
+ATARI_REFERENCE_FILE = "atari_reference_scores.csv"
+PAPER_MUJOCO_DMC_FILE = "paper_mujoco_dmc.csv"
+PAPER_ATARI_FILE = "paper_atari.csv"
+
+#: The paper's column for each algorithm name of the configs (ablations LSD/RSD have none).
+#: ``sd_espo`` (the release's full batch) and ``sd_espo_mb`` (the table's minibatch) both stand for
+#: the paper's SD-ESPO.
+PAPER_COLUMNS: dict[str, str] = {
+    "ppo": "PPO",
+    "sd_ppo": "SD-PPO",
+    "espo": "ESPO",
+    "sd_espo": "SD-ESPO",
+    "espo_mb": "ESPO",
+    "sd_espo_mb": "SD-ESPO",
+    "trpo": "TRPO",
+    "sd_trpo": "SD-TRPO",
+}
+
+#: The paper's table "Human normalized score in Atari games" (percent, 49 games, 10M samples).
+PAPER_ATARI_HNS: dict[str, dict[str, float]] = {
+    "mean": {"PPO": 615, "SD-PPO": 674, "ESPO": 293, "SD-ESPO": 403, "TRPO": -22, "SD-TRPO": -9},
+    "median": {
+        "PPO": 112,
+        "SD-PPO": 119,
+        "ESPO": 17,
+        "SD-ESPO": 56,
+        "TRPO": -2.7,
+        "SD-TRPO": -2.5,
+    },
+}
+
+
+def env_key(name: str) -> str:
+    """A spelling-independent key of an environment name.
+
+    The namespace (``ALE/``, ``dm_control/``), a version suffix (``-v5``) and case are dropped, and
+    ``_`` and ``.`` become ``-``.
+
+    >>> env_key("HalfCheetah-v5"), env_key("ALE/Pong-v5"), env_key("dog_run"), env_key("walker.walk")
+    ('halfcheetah', 'pong', 'dog-run', 'walker-walk')
+    """
+    base = name.rsplit("/", 1)[-1]
+    base = re.sub(r"-v\d+$", "", base)
+    base = re.sub(r"NoFrameskip$|Deterministic$", "", base)
+    return base.lower().replace("_", "-").replace(".", "-")
+
+
+def read_packaged_text(filename: str) -> str:
+    """The text of a data file of this package."""
+    return resources.files(__package__).joinpath(filename).read_text()
+
+
+def _rows(filename: str) -> list[dict[str, str]]:
+    return list(csv.DictReader(io.StringIO(read_packaged_text(filename))))
+
+
+@cache
+def atari_reference_scores() -> dict[str, tuple[str, float, float]]:
+    """env key -> ``(game, random, human)`` for the 55 games of the reference table."""
+    table = {}
+    for row in _rows(ATARI_REFERENCE_FILE):
+        entry = (row["game"], float(row["random"]), float(row["human"]))
+        table[env_key(row["ale_id"])] = entry
+        table[env_key(row["game"])] = entry
+    return table
+
+
+@cache
+def paper_results() -> dict[str, dict[str, float]]:
+    """env key -> {paper column (``PPO``, ``SD-PPO``, ...): the paper's final return or score}."""
+    table: dict[str, dict[str, float]] = {}
+    for filename, name_column in ((PAPER_MUJOCO_DMC_FILE, "task"), (PAPER_ATARI_FILE, "ale_id")):
+        for row in _rows(filename):
+            values = {
+                column: float(value)
+                for column, value in row.items()
+                if column not in ("suite", "task", "game", "ale_id") and value not in ("", None)
+            }
+            table[env_key(row[name_column])] = values
+    return table
+
+
+@cache
+def paper_env_order() -> dict[str, int]:
+    """env key -> position of the task in the paper's tables (to order the rows like the paper)."""
+    order: dict[str, int] = {}
+    for filename, name_column in ((PAPER_MUJOCO_DMC_FILE, "task"), (PAPER_ATARI_FILE, "game")):
+        for row in _rows(filename):
+            order.setdefault(env_key(row[name_column]), len(order))
+    return order

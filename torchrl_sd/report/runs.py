@@ -1,0 +1,319 @@
+"""Finding and reading run directories (layout: :mod:`torchrl_sd.run_files`), tolerating bad ones.
+
+A run whose files are missing or corrupt is loaded with its ``problems`` listed instead of raising,
+so that one bad run does not stop a report.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from torchrl_sd.report.stats import final_return
+from torchrl_sd.run_files import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
+
+#: The baseline of each algorithm name, used when a config has no ``algo.baseline``.
+BASELINES: dict[str, str] = {
+    "ppo": "ppo",
+    "sd_ppo": "ppo",
+    "espo": "espo",
+    "sd_espo": "espo",
+    "lsd_espo": "espo",
+    "rsd_espo": "espo",
+    "espo_mb": "espo_mb",
+    "sd_espo_mb": "espo_mb",
+    "trpo": "trpo",
+    "sd_trpo": "trpo",
+}
+
+#: Environment families in the order of the report.
+FAMILIES: tuple[str, ...] = ("mujoco", "dmc", "atari")
+
+#: Directories never searched for runs: Hydra's and W&B's own ``config.yaml`` live there.
+_SKIPPED_DIRS = {"wandb", "checkpoints", "__pycache__"}
+
+#: Status of a run: its ``summary.json`` status, or ``unfinished`` (no summary.json, the run is
+#: still going or was killed), or ``invalid`` (summary.json unreadable).
+COMPLETED, FAILED, UNFINISHED, INVALID = "completed", "failed", "unfinished", "invalid"
+
+
+def _natural_key(path: Path) -> list:
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", str(path))]
+
+
+def find_run_dirs(root: str | Path) -> list[Path]:
+    """The run directories under ``root`` (``root`` itself if it holds a ``config.yaml``).
+
+    Searches at any depth; does not descend into a run directory, hidden directories (``.hydra``)
+    or ``wandb``/``checkpoints`` directories. Sorted with numbers in numeric order.
+    """
+    root = Path(root)
+    found = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        if CONFIG_FILE in filenames:
+            found.append(Path(dirpath))
+            dirnames[:] = []
+            continue
+        dirnames[:] = [d for d in dirnames if not d.startswith(".") and d not in _SKIPPED_DIRS]
+    return sorted(found, key=_natural_key)
+
+
+def _nested_get(config: Any, dotted: str) -> Any:
+    node = config
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def infer_family(env_name: str) -> str:
+    """The family of an environment name, for configs without ``env.family``.
+
+    >>> infer_family("ALE/Pong-v5"), infer_family("Ant-v5"), infer_family("dog-run")
+    ('atari', 'mujoco', 'dmc')
+    """
+    if env_name.startswith("ALE/") or "NoFrameskip" in env_name:
+        return "atari"
+    if re.search(r"-v\d+$", env_name):
+        return "mujoco"
+    return "dmc"
+
+
+def default_baseline(algo: str) -> str:
+    """The baseline of an algorithm name without ``algo.baseline`` in its config.
+
+    >>> default_baseline("sd_ppo"), default_baseline("rsd_espo"), default_baseline("my_algo")
+    ('ppo', 'espo', 'my_algo')
+    """
+    if algo in BASELINES:
+        return BASELINES[algo]
+    for prefix in ("sd_", "lsd_", "rsd_"):
+        if algo.startswith(prefix):
+            return algo[len(prefix) :]
+    return algo
+
+
+def load_config(path: Path) -> dict[str, Any]:
+    """A run's ``config.yaml`` as plain containers (interpolations resolved where they can be)."""
+    from omegaconf import OmegaConf
+
+    config = OmegaConf.load(path)
+    try:
+        container = OmegaConf.to_container(config, resolve=True)
+    except Exception:  # an interpolation that cannot be resolved here (e.g. ${hydra:...})
+        container = OmegaConf.to_container(config, resolve=False)
+    if not isinstance(container, dict):
+        raise ValueError("config.yaml is not a mapping")
+    return container
+
+
+def _parse_column(cells: list[str]) -> tuple[np.ndarray, int]:
+    """A column of CSV cells as floats (NaN for an empty cell or one that is not a number)."""
+    try:  # fast path: NumPy parses the strings
+        return np.array([c if c.strip() else "nan" for c in cells], dtype=float), 0
+    except ValueError:
+        pass
+    values, bad = np.full(len(cells), np.nan), 0
+    for index, cell in enumerate(cells):
+        if cell.strip():
+            try:
+                values[index] = float(cell)
+            except ValueError:
+                bad += 1
+    return values, bad
+
+
+def read_metrics_tolerant(path: Path) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Columns of a ``metrics.csv`` as float arrays (NaN: empty or not a number) and warnings.
+
+    A last row with fewer cells than the header (a write cut short) is dropped.
+
+    Raises:
+        ValueError: the file is not CSV, has no header, no ``frames``/``train_return`` column, or
+            no rows.
+    """
+    warnings = []
+    with open(path, newline="") as handle:
+        try:
+            rows = list(csv.reader(handle))
+        except csv.Error as error:
+            raise ValueError(f"metrics.csv is not CSV ({error})") from error
+    if not rows:
+        raise ValueError("metrics.csv is empty")
+    header, body = rows[0], [row for row in rows[1:] if row]
+    missing = [name for name in ("frames", "train_return") if name not in header]
+    if missing:
+        raise ValueError(f"metrics.csv has no {'/'.join(missing)} column")
+    if body and len(body[-1]) < len(header):
+        body.pop()
+        warnings.append("metrics.csv: the last row is cut short, dropped")
+    if not body:
+        raise ValueError("metrics.csv has no rows")
+    width = len(header)
+    wrong = sum(len(row) != width for row in body)
+    if wrong:
+        warnings.append(f"metrics.csv: {wrong} row(s) with a wrong number of cells")
+        body = [(row + [""] * width)[:width] for row in body]
+    columns, bad_cells = {}, 0
+    for name, cells in zip(header, zip(*body, strict=True), strict=True):
+        columns[name], bad = _parse_column(list(cells))
+        bad_cells += bad
+    if bad_cells:
+        warnings.append(f"metrics.csv: {bad_cells} cell(s) that are not numbers, read as empty")
+    return columns, warnings
+
+
+@dataclass
+class Run:
+    """One run directory, read: what the report needs of it."""
+
+    path: Path
+    status: str
+    algo: str | None = None
+    baseline: str | None = None
+    env: str | None = None
+    family: str | None = None
+    seed: int | None = None
+    config: dict[str, Any] = field(default_factory=dict)
+    #: metrics column -> float array, NaN for an empty cell
+    metrics: dict[str, np.ndarray] = field(default_factory=dict)
+    #: Why the run cannot be counted (its files are missing or corrupt).
+    problems: list[str] = field(default_factory=list)
+    #: Things worth knowing that do not stop the run from being counted.
+    warnings: list[str] = field(default_factory=list)
+    error: str | None = None
+    #: ``summary.json`` as written by the run (empty when there is none)
+    summary: dict[str, Any] = field(default_factory=dict)
+    final_return: float | None = None
+    final_eval_return: float | None = None
+    final_frames: float | None = None
+    #: The column of the run in the tables: ``algo``, plus ``[key=value]`` for ``--group-by`` keys.
+    label: str | None = None
+    #: The label of the baseline column this run's label is compared with (set by the tables).
+    baseline_label: str | None = None
+
+    @property
+    def usable(self) -> bool:
+        """Whether the run has a config and a final return."""
+        return not self.problems and self.final_return is not None
+
+    def counted(self, include_unfinished: bool = False) -> bool:
+        """Whether the run enters means, aggregates and curves."""
+        ok_status = self.status == COMPLETED or (include_unfinished and self.status == UNFINISHED)
+        return self.usable and ok_status
+
+    def reason_not_counted(self, include_unfinished: bool = False) -> str | None:
+        """Why the run is left out, or ``None`` when it is counted."""
+        if self.counted(include_unfinished):
+            return None
+        reasons = []
+        if self.status == FAILED:
+            reasons.append("failed" + (f": {self.error}" if self.error else ""))
+        elif self.status == UNFINISHED:
+            reasons.append("unfinished (no summary.json)")
+        elif self.status != COMPLETED:
+            reasons.append(f"status {self.status}")
+        reasons.extend(self.problems)
+        return "; ".join(reasons)
+
+    def column(self, name: str) -> np.ndarray:
+        """A metrics column (all NaN when the run did not log it)."""
+        length = len(self.metrics.get("frames", []))
+        return self.metrics.get(name, np.full(length, np.nan))
+
+
+def _label(algo: str, config: dict[str, Any], group_by: tuple[str, ...]) -> str:
+    parts = []
+    for key in group_by:
+        value = _nested_get(config, key)
+        if value is not None:
+            parts.append(f"{key.rsplit('.', 1)[-1]}={value}")
+    return f"{algo}[{','.join(parts)}]" if parts else algo
+
+
+def _read_status(run: Run) -> None:
+    path = run.path / SUMMARY_FILE
+    if not path.exists():
+        run.status = UNFINISHED
+        return
+    try:
+        summary = json.loads(path.read_text())
+        run.status = str(summary.get("status", INVALID))
+        run.error = summary.get("error") or None
+        run.summary = summary
+    except (OSError, ValueError, AttributeError) as error:
+        run.status = INVALID
+        run.problems.append(f"summary.json unreadable ({type(error).__name__})")
+
+
+def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
+    """Read one run directory; never raises for bad files (they are listed in ``problems``)."""
+    run = Run(path=Path(path), status=INVALID)
+    _read_status(run)
+    try:
+        run.config = load_config(run.path / CONFIG_FILE)
+    except Exception as error:
+        run.problems.append(f"config.yaml unreadable ({type(error).__name__}: {error})")
+        return run
+    algo = _nested_get(run.config, "algo.name")
+    env = _nested_get(run.config, "env.name")
+    if algo is None or env is None:
+        run.problems.append("config.yaml has no algo.name or env.name")
+        return run
+    run.algo, run.env = str(algo), str(env)
+    run.baseline = str(_nested_get(run.config, "algo.baseline") or default_baseline(run.algo))
+    run.family = str(_nested_get(run.config, "env.family") or infer_family(run.env))
+    seed = _nested_get(run.config, "seed")
+    try:
+        run.seed = int(seed) if seed is not None else None
+    except (TypeError, ValueError):
+        run.warnings.append(f"seed {seed!r} is not an integer")
+    run.label = _label(run.algo, run.config, group_by)
+    try:
+        run.metrics, warnings = read_metrics_tolerant(run.path / METRICS_FILE)
+        run.warnings.extend(warnings)
+    except FileNotFoundError:
+        run.problems.append("metrics.csv missing")
+        return run
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        run.problems.append(str(error) if isinstance(error, ValueError) else repr(error))
+        return run
+    run.final_return = final_return(run.metrics["train_return"])
+    if run.final_return is None:
+        run.problems.append("metrics.csv has no train_return value")
+    logged = run.summary.get("final_return")
+    if (
+        isinstance(logged, int | float)
+        and run.final_return is not None
+        and not math.isclose(logged, run.final_return, rel_tol=1e-6, abs_tol=1e-6)
+    ):
+        run.warnings.append(
+            f"summary.json final_return {logged:g} differs from the report's {run.final_return:g}"
+        )
+    last_eval = float(run.column("eval_return")[-1])
+    if math.isfinite(last_eval):
+        run.final_eval_return = last_eval
+    frames = run.metrics["frames"][np.isfinite(run.metrics["frames"])]
+    run.final_frames = float(frames[-1]) if len(frames) else None
+    return run
+
+
+def load_runs(roots: list[str | Path], group_by: tuple[str, ...] = ()) -> list[Run]:
+    """All runs under ``roots`` (each directory once, in the order found)."""
+    seen, runs = set(), []
+    for root in roots:
+        for path in find_run_dirs(root):
+            resolved = path.resolve()
+            if resolved not in seen:
+                seen.add(resolved)
+                runs.append(load_run(path, group_by))
+    return runs

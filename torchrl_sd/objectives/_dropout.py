@@ -9,13 +9,24 @@ statistics are taken over.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from tensordict.nn import dispatch
 from torchrl.objectives.ppo import _check_advantage_broadcast
 from torchrl.objectives.utils import _sum_td_features
 
-from torchrl_sd.masks import ON_EMPTY, OnEmpty, apply_on_empty, check_choice, check_threshold
+from torchrl_sd.masks import (
+    ON_EMPTY,
+    SIDES,
+    OnEmpty,
+    Side,
+    apply_on_empty,
+    check_choice,
+    check_threshold,
+    ratio_dropout_mask,
+)
 from torchrl_sd.stats import (
     effective_sample_size,
     mask_count,
@@ -326,3 +337,27 @@ class SampleDropoutLossMixin:
             "target_critic_network_params",
         )
         return td_out
+
+
+class RatioDropoutLossMixin(SampleDropoutLossMixin):
+    """The ratio indicator of SD-PPO and SD-ESPO: ``delta`` and ``side`` before the parent's args."""
+
+    def __init__(
+        self,
+        actor_network: Any = None,
+        critic_network: Any = None,
+        *,
+        delta: float | None,
+        side: Side,
+        critic_dropout: bool,
+        on_empty: OnEmpty,
+        **kwargs: Any,
+    ) -> None:
+        check_choice("side", side, SIDES)
+        self.delta = delta
+        self.side = side
+        self._init_sample_dropout(delta, critic_dropout, on_empty)
+        super().__init__(actor_network, critic_network, **kwargs)
+
+    def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor:
+        return ratio_dropout_mask(log_weight, self.delta, self.side)

@@ -5,16 +5,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import torch
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import PPOLoss
 
-from torchrl_sd.masks import SIDES, OnEmpty, Side, check_choice, ratio_dropout_mask
-from torchrl_sd.objectives._dropout import SampleDropoutLossMixin
+from torchrl_sd.masks import OnEmpty, Side
+from torchrl_sd.objectives._dropout import RatioDropoutLossMixin
 
 
-class SDESPOLoss(SampleDropoutLossMixin, PPOLoss):
+class SDESPOLoss(RatioDropoutLossMixin, PPOLoss):
     r"""ESPO's unclipped surrogate with sample dropout (SD-ESPO, Lin et al.).
 
     ESPO (Sun et al., "You May Not Need Ratio Clipping in PPO") optimises the plain importance
@@ -88,11 +87,12 @@ class SDESPOLoss(SampleDropoutLossMixin, PPOLoss):
         on_empty: OnEmpty = "keep_all",
         **kwargs: Any,
     ) -> None:
-        check_choice("side", side, SIDES)
-        self.delta = delta
-        self.side = side
-        self._init_sample_dropout(delta, critic_dropout, on_empty)
-        super().__init__(actor_network, critic_network, **kwargs)
-
-    def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor:
-        return ratio_dropout_mask(log_weight, self.delta, self.side)
+        super().__init__(
+            actor_network,
+            critic_network,
+            delta=delta,
+            side=side,
+            critic_dropout=critic_dropout,
+            on_empty=on_empty,
+            **kwargs,
+        )

@@ -10,12 +10,12 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss
 
-from torchrl_sd.masks import SIDES, OnEmpty, Side, check_choice, ratio_dropout_mask
-from torchrl_sd.objectives._dropout import SampleDropoutLossMixin
+from torchrl_sd.masks import OnEmpty, Side
+from torchrl_sd.objectives._dropout import RatioDropoutLossMixin
 from torchrl_sd.stats import masked_mean
 
 
-class SDClipPPOLoss(SampleDropoutLossMixin, ClipPPOLoss):
+class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
     r"""Clipped PPO with sample dropout (SD-PPO, Lin et al.): a drop-in for :class:`~torchrl.objectives.ClipPPOLoss`.
 
     With ``r_i = pi(a_i|s_i) / pi_old(a_i|s_i)`` and the dropout indicator
@@ -113,14 +113,15 @@ class SDClipPPOLoss(SampleDropoutLossMixin, ClipPPOLoss):
         on_empty: OnEmpty = "keep_all",
         **kwargs: Any,
     ) -> None:
-        check_choice("side", side, SIDES)
-        self.delta = delta
-        self.side = side
-        self._init_sample_dropout(delta, critic_dropout, on_empty)
-        super().__init__(actor_network, critic_network, **kwargs)
-
-    def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor:
-        return ratio_dropout_mask(log_weight, self.delta, self.side)
+        super().__init__(
+            actor_network,
+            critic_network,
+            delta=delta,
+            side=side,
+            critic_dropout=critic_dropout,
+            on_empty=on_empty,
+            **kwargs,
+        )
 
     def _surrogate(
         self,

@@ -169,19 +169,25 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             return list(self.actor_network_params.values(True, True))
         return list(self.actor_network.parameters())
 
+    def _trust_region_batch(self, tensordict: TensorDictBase) -> _TrustRegionBatch:
+        """The batch with its advantages and the current (= old) policy, without gradient."""
+        advantage, _ = self._advantage(tensordict)
+        with torch.no_grad():
+            log_weight, old_dist, _, _ = self._log_weight(
+                tensordict, adv_shape=advantage.shape[:-1]
+            )
+        valid = self._validity_mask(tensordict, log_weight)
+        return _TrustRegionBatch(tensordict, advantage, old_dist, log_weight, valid)
+
     def _policy_terms(
-        self,
-        tensordict: TensorDictBase,
-        advantage: torch.Tensor,
-        old_dist: torch.distributions.Distribution,
-        valid: torch.Tensor | None,
-        kept: torch.Tensor | None,
+        self, batch: _TrustRegionBatch, kept: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Surrogate over ``kept``, mean KL over ``valid`` and per-sample KL, at the current θ."""
+        """Surrogate over ``kept``, mean KL over the valid samples and per-sample KL, at θ."""
         log_weight, dist, _, log_is_weight = self._log_weight(
-            tensordict, adv_shape=advantage.shape[:-1]
+            batch.tensordict, adv_shape=batch.advantage.shape[:-1]
         )
-        in_use = valid if kept is None else kept
+        in_use = batch.valid if kept is None else kept
+        advantage = batch.advantage
         if self.normalize_advantage:
             advantage = masked_standardize(
                 advantage, in_use, exclude_dims=tuple(self.normalize_advantage_exclude_dims)
@@ -192,20 +198,14 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             advantage = torch.where(in_use, advantage, 0)
             surrogate_log_weight = torch.where(in_use, log_weight, 0)
         gain, _ = self._surrogate(surrogate_log_weight, log_is_weight, advantage, in_use)
-        kl = per_sample_kl(old_dist, dist, log_weight.squeeze(-1)).unsqueeze(-1)
-        return masked_mean(gain, in_use), masked_mean(kl, valid), kl
+        kl = per_sample_kl(batch.old_dist, dist, log_weight.squeeze(-1)).unsqueeze(-1)
+        return masked_mean(gain, in_use), masked_mean(kl, batch.valid), kl
 
     def _natural_gradient_step(
-        self,
-        tensordict: TensorDictBase,
-        advantage: torch.Tensor,
-        old_dist: torch.distributions.Distribution,
-        valid: torch.Tensor | None,
-        kept: torch.Tensor | None,
-        params: list[torch.Tensor],
+        self, batch: _TrustRegionBatch, kept: torch.Tensor | None, params: list[torch.Tensor]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The trust-region step ``s`` on the surrogate over ``kept``, ``g.s``, and the surrogate."""
-        surrogate, mean_kl, _ = self._policy_terms(tensordict, advantage, old_dist, valid, kept)
+        surrogate, mean_kl, _ = self._policy_terms(batch, kept)
         gradient = flat_grad(surrogate, params, retain_graph=True)
         kl_gradient = flat_grad(mean_kl, params, create_graph=True)
 
@@ -219,38 +219,28 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         step = trust_region_step(direction, fisher_vector_product(direction), self.max_kl)
         return step, gradient @ step, surrogate.detach()
 
-    def _trial_step_mask(
-        self,
-        tensordict: TensorDictBase,
-        advantage: torch.Tensor,
-        old_dist: torch.distributions.Distribution,
-        valid: torch.Tensor | None,
-        params: list[torch.Tensor],
-    ) -> torch.Tensor:
-        """Steps (1)-(3) of SD-TRPO: ``KL(pi_old || pi_trial) < rho`` after the full step on all samples.
+    def _kept_samples(
+        self, batch: _TrustRegionBatch, params: list[torch.Tensor]
+    ) -> torch.Tensor | None:
+        """The samples the update optimises: ``None`` (every valid one) without dropout.
 
-        The parameters are restored before returning.
+        With dropout, a mask present in the input, or steps (1)-(3) of SD-TRPO: the full step
+        on every sample, ``KL(pi_old || pi_trial) < rho`` per sample, the parameters restored.
         """
-        old_params = flat_parameters(params)
-        step, _, _ = self._natural_gradient_step(
-            tensordict, advantage, old_dist, valid, None, params
-        )
-        assign_flat_parameters(params, old_params + step)
-        with torch.no_grad():
-            _, _, trial_kl = self._policy_terms(tensordict, advantage, old_dist, valid, None)
-        assign_flat_parameters(params, old_params)
-        return kl_dropout_mask(trial_kl, self.rho)
-
-    def _old_policy(
-        self, tensordict: TensorDictBase
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.distributions.Distribution, torch.Tensor | None]:
-        """Advantage, log-weight, the current (= old) distribution without gradient, validity."""
-        advantage, _ = self._advantage(tensordict)
-        with torch.no_grad():
-            log_weight, old_dist, _, _ = self._log_weight(
-                tensordict, adv_shape=advantage.shape[:-1]
-            )
-        return advantage, log_weight, old_dist, self._validity_mask(tensordict, log_weight)
+        if self.dropout_threshold is None:
+            return None
+        keep = batch.tensordict.get(self.tensor_keys.sample_dropout_mask, default=None)
+        if keep is not None:
+            keep = self._expand_loss_mask(keep.bool(), batch.log_weight)
+        else:
+            old_params = flat_parameters(params)
+            step, _, _ = self._natural_gradient_step(batch, None, params)
+            assign_flat_parameters(params, old_params + step)
+            with torch.no_grad():
+                _, _, trial_kl = self._policy_terms(batch, None)
+            assign_flat_parameters(params, old_params)
+            keep = kl_dropout_mask(trial_kl, self.rho)
+        return apply_on_empty(keep, batch.valid, self.on_empty)
 
     def dropout_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The KL mask :meth:`update_actor` would use on ``tensordict`` with the current parameters.
@@ -258,23 +248,10 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         That is the trial-step mask of SD-TRPO (or a mask already present in the input),
         with ``on_empty`` applied; every valid sample when ``rho`` is ``None``.
         """
-        tensordict = tensordict.clone(False)
         with torch.enable_grad():
-            advantage, log_weight, old_dist, valid = self._old_policy(tensordict)
-            if self.dropout_threshold is None:
-                kept = valid
-            else:
-                keep = tensordict.get(self.tensor_keys.sample_dropout_mask, default=None)
-                if keep is None:
-                    keep = self._trial_step_mask(
-                        tensordict, advantage, old_dist, valid, self._actor_parameters()
-                    )
-                else:
-                    keep = self._expand_loss_mask(keep.bool(), log_weight)
-                kept = apply_on_empty(keep, valid, self.on_empty)
-        if kept is None:
-            kept = torch.ones_like(log_weight, dtype=torch.bool)
-        return kept.squeeze(-1)
+            batch = self._trust_region_batch(tensordict.clone(False))
+            kept = self._kept_samples(batch, self._actor_parameters())
+        return batch.in_use(kept).squeeze(-1)
 
     def update_actor(self, tensordict: TensorDictBase) -> TensorDict:
         """Perform one (SD-)TRPO update of the actor parameters in place.
@@ -292,29 +269,15 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             ``surrogate_improvement``, ``expected_improvement``, ``kept_fraction`` and the
             ``sample_dropout_mask`` used (shaped like the batch).
         """
-        tensordict = tensordict.clone(False)
-        advantage, log_weight, old_dist, valid = self._old_policy(tensordict)
+        batch = self._trust_region_batch(tensordict.clone(False))
         params = self._actor_parameters()
         old_params = flat_parameters(params)
-
-        kept = None
-        if self.dropout_threshold is not None:
-            keep = tensordict.get(self.tensor_keys.sample_dropout_mask, default=None)
-            if keep is None:
-                keep = self._trial_step_mask(tensordict, advantage, old_dist, valid, params)
-            else:
-                keep = self._expand_loss_mask(keep.bool(), log_weight)
-            kept = apply_on_empty(keep, valid, self.on_empty)
-
-        step, expected_improvement, old_surrogate = self._natural_gradient_step(
-            tensordict, advantage, old_dist, valid, kept, params
-        )
+        kept = self._kept_samples(batch, params)
+        step, expected_improvement, old_surrogate = self._natural_gradient_step(batch, kept, params)
         accepted, trials, kl, improvement = self._line_search(
-            tensordict, advantage, old_dist, valid, kept, params, old_params, step, old_surrogate
+            batch, kept, params, old_params, step, old_surrogate
         )
-        in_use = valid if kept is None else kept
-        if in_use is None:
-            in_use = torch.ones_like(log_weight, dtype=torch.bool)
+        in_use = batch.in_use(kept)
         return TensorDict(
             {
                 "kl": kl,
@@ -322,8 +285,8 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
                 "step_accepted": torch.tensor(accepted),
                 "surrogate_improvement": improvement,
                 "expected_improvement": expected_improvement.detach(),
-                "kept_fraction": mask_count(log_weight, in_use)
-                / mask_count(log_weight, valid).clamp_min(1),
+                "kept_fraction": mask_count(batch.log_weight, in_use)
+                / mask_count(batch.log_weight, batch.valid).clamp_min(1),
                 "sample_dropout_mask": in_use.squeeze(-1),
             }
         )
@@ -331,10 +294,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
     @torch.no_grad()
     def _line_search(
         self,
-        tensordict: TensorDictBase,
-        advantage: torch.Tensor,
-        old_dist: torch.distributions.Distribution,
-        valid: torch.Tensor | None,
+        batch: _TrustRegionBatch,
         kept: torch.Tensor | None,
         params: list[torch.Tensor],
         old_params: torch.Tensor,
@@ -345,7 +305,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         fraction = 1.0
         for trial in range(1, self.line_search_steps + 1):
             assign_flat_parameters(params, old_params + fraction * step)
-            surrogate, mean_kl, _ = self._policy_terms(tensordict, advantage, old_dist, valid, kept)
+            surrogate, mean_kl, _ = self._policy_terms(batch, kept)
             improvement = surrogate - old_surrogate
             within_region = bool(mean_kl.isfinite()) and mean_kl <= self.kl_tolerance * self.max_kl
             if within_region and improvement > 0:
@@ -358,3 +318,22 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             torch.zeros_like(mean_kl),
             torch.zeros_like(improvement),
         )
+
+
+@dataclass
+class _TrustRegionBatch:
+    """What one TRPO update works on: the batch, its advantages and the old policy."""
+
+    tensordict: TensorDictBase
+    advantage: torch.Tensor
+    old_dist: torch.distributions.Distribution
+    log_weight: torch.Tensor
+    valid: torch.Tensor | None
+
+    def in_use(self, kept: torch.Tensor | None) -> torch.Tensor:
+        """``kept``, or every valid sample when it is ``None``."""
+        if kept is not None:
+            return kept
+        if self.valid is not None:
+            return self.valid
+        return torch.ones_like(self.log_weight, dtype=torch.bool)

@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from torchrl_sd import EarlyStopOnRatioDeviation
 from torchrl_sd.agents import make_agent
+from torchrl_sd.collectors import SimulatorCollector
 from torchrl_sd.config import ConfigError, make_loss, resolve_device, validate_config
 from torchrl_sd.envs import make_env
 from torchrl_sd.run_files import (
@@ -128,14 +129,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     metrics = MetricsWriter(run_dir, keep_iterations=iteration if iteration else None)
 
     remaining = (cfg.total_frames // algo.frames_per_batch) * algo.frames_per_batch - frames
-    collector = Collector(
-        env,
-        actor,
-        frames_per_batch=algo.frames_per_batch,
-        total_frames=max(remaining, algo.frames_per_batch),
-        device=device,
-        env_device="cpu",
-    )
+    collector = make_collector(cfg, env, actor, max(remaining, algo.frames_per_batch), device)
     progress = tqdm(total=cfg.total_frames, initial=frames, unit="frame", disable=not cfg.progress)
     recent_return = math.nan
     started = time.perf_counter() - wall_time
@@ -238,6 +232,25 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     progress.close()
     collector.shutdown()
     return {"iterations": iteration, "frames": frames, "wall_time": time.perf_counter() - started}
+
+
+def make_collector(
+    cfg: DictConfig, env: Any, actor: Any, total_frames: int, device: torch.device
+) -> Any:
+    """``collector=fast`` (default): same batches as TorchRL's ``Collector``, several times faster."""
+    frames_per_batch = cfg.algo.frames_per_batch
+    if cfg.collector == "torchrl":
+        return Collector(
+            env,
+            actor,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            device=device,
+            env_device="cpu",
+        )
+    return SimulatorCollector(
+        env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, device=device
+    )
 
 
 def make_logger(cfg: DictConfig, run_dir: Path) -> Any:

@@ -24,6 +24,7 @@ from torchrl_sd.objectives.trpo import SDTRPOLoss
 LOSS_FAMILIES: tuple[str, ...] = ("ppo", "espo", "trpo")
 DEVICES: tuple[str, ...] = ("cpu", "cuda", "auto")
 LOGGERS: tuple[str, ...] = ("csv", "wandb", "tensorboard")
+COLLECTORS: tuple[str, ...] = ("fast", "torchrl")
 
 
 class ConfigError(ValueError):
@@ -126,6 +127,8 @@ def validate_config(cfg: Any) -> None:
         raise ConfigError(
             f"algo.dropout.on_empty must be keep_all or skip, got {dropout.on_empty!r}."
         )
+    if cfg.collector not in COLLECTORS:
+        raise ConfigError(f"collector must be one of {COLLECTORS}, got {cfg.collector!r}.")
     if cfg.logger.backend not in LOGGERS:
         raise ConfigError(f"logger.backend must be one of {LOGGERS}, got {cfg.logger.backend!r}.")
     if cfg.logger.backend == "tensorboard" and importlib.util.find_spec("tensorboard") is None:

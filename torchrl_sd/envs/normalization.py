@@ -31,9 +31,11 @@ class RunningMeanStd:
 
     def update(self, batch: np.ndarray) -> None:
         """Fold a batch (first dimension = samples) into the statistics."""
+        # plain arithmetic: np.mean/np.var cost more than the maths on one env's batch
         batch_count = batch.shape[0]
-        batch_mean = batch.mean(0)
-        batch_var = batch.var(0)
+        batch_mean = batch.sum(0) / batch_count
+        centred = batch - batch_mean
+        batch_var = (centred * centred).sum(0) / batch_count
         delta = batch_mean - self.mean
         total = self.count + batch_count
         self.mean = self.mean + delta * batch_count / total

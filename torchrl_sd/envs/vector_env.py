@@ -132,12 +132,11 @@ class SimulatorVectorEnv(EnvBase):
         self, done: np.ndarray, terminated: np.ndarray, truncated: np.ndarray
     ) -> TensorDict:
         n = self.batch_size[0]
+        episode_return = torch.from_numpy(self._episode_return.astype(np.float32))
         return TensorDict(
             {
-                "observation": self._observation(self._raw_observation),
-                "episode_return": torch.from_numpy(self._episode_return.astype(np.float32)).view(
-                    n, 1
-                ),
+                "observation": self.observation(),
+                "episode_return": episode_return.view(n, 1),
                 "episode_length": torch.from_numpy(self._episode_length.copy()).view(n, 1),
                 "done": torch.from_numpy(done).view(n, 1),
                 "terminated": torch.from_numpy(terminated).view(n, 1),
@@ -147,35 +146,43 @@ class SimulatorVectorEnv(EnvBase):
             device=self.device,
         )
 
-    # -- EnvBase ----------------------------------------------------------------------------
+    # -- the simulators, batched; used by EnvBase's methods and by SimulatorCollector ------
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDict:
-        n = self.batch_size[0]
-        flags = np.zeros(n, dtype=bool)
+    def observation(self) -> torch.Tensor:
+        """The current observations, normalised, on the env's device."""
+        return self._observation(self._raw_observation)
+
+    def episode_statistics(self) -> tuple[np.ndarray, np.ndarray]:
+        """Undiscounted return and length of each simulator's running (or just ended) episode."""
+        return self._episode_return, self._episode_length
+
+    def reset_simulators(self, flags: np.ndarray | None = None) -> None:
+        """Reset the flagged simulators (all when ``None``).
+
+        Right after :meth:`set_state` the first call does nothing: the restored episodes go on.
+        """
         if self._resume_pending:
-            # the state was restored from a checkpoint: continue the running episodes
             self._resume_pending = False
+            return
+        n = self.batch_size[0]
+        flags = np.ones(n, dtype=bool) if flags is None else flags
+        fresh = [self.simulators[i].reset() for i in np.flatnonzero(flags)]
+        if not fresh:
+            return
+        if self._raw_observation is None:
+            self._raw_observation = np.stack(fresh)
         else:
-            reset = None if tensordict is None else tensordict.get("_reset", None)
-            flags = np.ones(n, dtype=bool) if reset is None else reset.view(n).cpu().numpy()
-            fresh = [self.simulators[i].reset() for i in np.flatnonzero(flags)]
-            if self._raw_observation is None:
-                self._raw_observation = np.stack(fresh)
-            elif fresh:
-                self._raw_observation = self._raw_observation.copy()
-                self._raw_observation[flags] = np.stack(fresh)
-            self._episode_return[flags] = 0.0
-            self._episode_length[flags] = 0
-            if self.normalize_observations and self.update_statistics and flags.any():
-                self.observation_rms.update(self._raw_observation[flags])
-        not_done = np.zeros(n, dtype=bool)
-        return self._output(not_done, not_done, not_done)
+            self._raw_observation = self._raw_observation.copy()
+            self._raw_observation[flags] = np.stack(fresh)
+        self._episode_return[flags] = 0.0
+        self._episode_length[flags] = 0
+        if self.normalize_observations and self.update_statistics:
+            self.observation_rms.update(self._raw_observation[flags])
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        action = tensordict.get("action")
-        if self.simulators[0].num_actions is not None:
-            action = action.argmax(-1)
-        actions = action.detach().cpu().numpy()
+    def step_simulators(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Step every simulator; return the (transformed) rewards, done, terminated, truncated."""
         results = [sim.step(a) for sim, a in zip(self.simulators, actions, strict=True)]
         self._raw_observation = np.stack([r[0] for r in results])
         raw_reward = np.array([r[1] for r in results])
@@ -186,9 +193,28 @@ class SimulatorVectorEnv(EnvBase):
         self._episode_length += 1
         if self.normalize_observations and self.update_statistics:
             self.observation_rms.update(self._raw_observation)
-        reward = self._reward(raw_reward, done)
+        return self._reward(raw_reward, done).astype(np.float32), done, terminated, truncated
+
+    def actions_to_numpy(self, action: torch.Tensor) -> np.ndarray:
+        """The simulators' actions: indices for one-hot actions, the vectors otherwise."""
+        if self.simulators[0].num_actions is not None:
+            action = action.argmax(-1)
+        return action.detach().cpu().numpy()
+
+    # -- EnvBase ----------------------------------------------------------------------------
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDict:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        self.reset_simulators(None if reset is None else reset.view(-1).cpu().numpy())
+        not_done = np.zeros(self.batch_size[0], dtype=bool)
+        return self._output(not_done, not_done, not_done)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        reward, done, terminated, truncated = self.step_simulators(
+            self.actions_to_numpy(tensordict.get("action"))
+        )
         out = self._output(done, terminated, truncated)
-        out.set("reward", torch.from_numpy(reward.astype(np.float32)).to(self.device).view(-1, 1))
+        out.set("reward", torch.from_numpy(reward).to(self.device).view(-1, 1))
         return out
 
     def _set_seed(self, seed: int | None) -> None:

@@ -198,7 +198,7 @@ class SimulatorVectorEnv(EnvBase):
     def actions_to_numpy(self, action: torch.Tensor) -> np.ndarray:
         """The simulators' actions: indices for one-hot actions, the vectors otherwise."""
         if self.simulators[0].num_actions is not None:
-            action = action.argmax(-1)
+            action = action.to(torch.float32).argmax(-1)
         return action.detach().cpu().numpy()
 
     # -- EnvBase ----------------------------------------------------------------------------

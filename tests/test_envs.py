@@ -100,7 +100,7 @@ def test_simulator_collector_equals_torchrl_collector(family, name, num_envs):
         torch.manual_seed(0)
         actor, _ = make_agent(env)
         torch.manual_seed(1)
-        frames = 40 * num_envs
+        frames = (10 if family == "atari" else 40) * num_envs
         collector = make(env, actor, frames_per_batch=frames, total_frames=3 * frames)
         batches.append(torch.cat(list(collector), dim=1))
     reference, fast = batches

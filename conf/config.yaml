@@ -34,4 +34,4 @@ hydra:
   sweep:
     # deterministic, so that the same sweep command resumes its runs
     dir: multirun
-    subdir: ${hydra.job.override_dirname}
+    subdir: ${sweep_subdir:${hydra.job.override_dirname}}

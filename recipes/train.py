@@ -12,6 +12,7 @@ log, check for non-finite values and checkpoint. Everything reusable lives in ``
 
 from __future__ import annotations
 
+import hashlib
 import math
 import re
 import shutil
@@ -23,6 +24,7 @@ from typing import Any
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.collectors import Collector
@@ -45,10 +47,6 @@ from torchrl_sd.run_files import (
     atomic_torch_save,
     read_summary,
     write_summary,
-)
-
-OmegaConf.register_new_resolver(
-    "slug", lambda name: re.sub(r"[^A-Za-z0-9._-]+", "_", name), replace=True
 )
 
 
@@ -276,9 +274,28 @@ def final_summary(run_dir: Path) -> dict[str, Any]:
 
 
 def discard_if_fresh(run_dir: Path) -> None:
-    """Remove a run directory that holds nothing but what Hydra wrote on startup."""
-    if run_dir.exists() and {path.name for path in run_dir.iterdir()} <= {".hydra", "train.log"}:
-        shutil.rmtree(run_dir)
+    """Remove a run directory holding only what Hydra wrote on startup, and emptied parents."""
+    if not run_dir.exists() or {p.name for p in run_dir.iterdir()} - {".hydra", "train.log"}:
+        return
+    shutil.rmtree(run_dir)
+    cwd = Path.cwd()
+    for parent in run_dir.absolute().parents:
+        if parent == cwd or not parent.is_relative_to(cwd) or any(parent.iterdir()):
+            break
+        parent.rmdir()
+
+
+def sweep_subdir(overrides: str) -> str:
+    """A job's directory in a sweep: its overrides, filesystem-safe and at most 200 characters."""
+    name = re.sub(r"[^A-Za-z0-9._=,+-]+", "_", overrides) or "default"
+    if len(name) > 200:
+        name = f"{name[:180]}-{hashlib.sha1(overrides.encode()).hexdigest()[:12]}"
+    return name
+
+
+# resolvers of conf/config.yaml's run and sweep directories
+OmegaConf.register_new_resolver("slug", lambda name: re.sub(r"[^A-Za-z0-9._-]+", "_", name))
+OmegaConf.register_new_resolver("sweep_subdir", sweep_subdir)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
@@ -289,6 +306,8 @@ def main(cfg: DictConfig) -> None:
     except ConfigError as error:
         discard_if_fresh(run_dir)
         print(f"error: {error}", file=sys.stderr)
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            raise  # Hydra marks this job failed, runs the others and exits 1 at the end
         sys.exit(2)
     summary = read_summary(run_dir)
     if cfg.resume and summary is not None and summary["status"] == "completed":

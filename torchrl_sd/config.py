@@ -65,7 +65,9 @@ def check_env_id(family: str, name: str) -> None:
 
         gym.register_envs(ale_py)
         if name not in gym.registry:
-            raise ConfigError(f"env.name {name!r} is not an ALE game with a ROM in ale-py.")
+            raise ConfigError(
+                f"env.name {name!r} (env.game) is not an ALE game with a ROM in ale-py."
+            )
         return
     if name not in gym.registry:
         raise ConfigError(f"env.name {name!r} is not a registered Gymnasium environment.")
@@ -89,6 +91,8 @@ def validate_config(cfg: Any) -> None:
         raise ConfigError(f"algo.family must be one of {LOSS_FAMILIES}, got {algo.family!r}.")
     for name in ("frames_per_batch", "minibatch_size", "epochs"):
         _positive_int(f"algo.{name}", algo[name])
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}.")
     _positive_int("total_frames", cfg.total_frames)
     _positive_int("num_envs", cfg.num_envs)
     _positive("algo.gamma", algo.gamma)

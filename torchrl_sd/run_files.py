@@ -10,7 +10,8 @@ A run directory (one Hydra job) holds:
   ``"completed"`` or ``"failed"`` (then ``error`` holds the message). A run directory without it
   is still running or was killed.
 
-A sweep directory (Hydra multirun) holds one run directory per job, numbered ``0``, ``1``, ...
+A sweep directory (Hydra multirun, ``multirun/`` by default) holds one run directory per job, named
+after the job's overrides (``algo=sd_ppo,seed=0``), so that the same sweep command resumes.
 """
 
 from __future__ import annotations

@@ -242,3 +242,14 @@ def test_same_seed_gives_the_same_run(tmp_path: Path) -> None:
     assert states[0].keys() == states[1].keys()
     for key in states[0]:
         assert torch.equal(states[0][key], states[1][key]), key
+
+
+def test_a_non_finite_parameter_stops_the_run_with_its_name(tmp_path: Path) -> None:
+    result = run_recipe(tmp_path, "env=hopper", "algo.lr=1e30", *tiny(4096))
+    assert result.returncode != 0
+    assert re.search(r"iteration 1: (parameter \S+|loss_\w+) is not finite", result.stderr), (
+        describe(result)
+    )
+    (run_dir,) = run_dirs(tmp_path)
+    assert read_summary(run_dir)["status"] == "failed"
+    assert not (run_dir / "checkpoints" / "last.pt").exists(), "a bad state is never checkpointed"

@@ -99,9 +99,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     )
     is_trpo = algo.family == "trpo"
     if is_trpo:
-        optimizer = torch.optim.Adam(critic.parameters(), lr=algo.critic_lr)
+        optimizer = torch.optim.Adam(critic.parameters(), lr=algo.critic_lr, fused=True)
     else:
-        optimizer = torch.optim.Adam(loss.parameters(), lr=algo.lr, eps=algo.adam_eps)
+        optimizer = torch.optim.Adam(loss.parameters(), lr=algo.lr, eps=algo.adam_eps, fused=True)
     stopper = (
         EarlyStopOnRatioDeviation(algo.early_stop_delta, loss_module=loss)
         if algo.early_stop_delta is not None

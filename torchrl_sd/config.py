@@ -162,6 +162,7 @@ def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) ->
             critic_dropout=dropout.critic_dropout,
             on_empty=dropout.on_empty,
             normalize_advantage=algo.normalize_advantage,
+            functional=False,
         )
     common = dict(
         delta=dropout.delta,
@@ -172,6 +173,8 @@ def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) ->
         entropy_coeff=algo.entropy_coeff,
         loss_critic_type="l2",
         normalize_advantage=algo.normalize_advantage,
+        # no target parameters are needed: skip swapping functional parameters in every call
+        functional=False,
     )
     if algo.family == "espo":
         return SDESPOLoss(actor, critic, **common)

@@ -1,0 +1,82 @@
+"""The benchmarks in ``benchmarks/`` run: each in its smoke mode, as a subprocess.
+
+Only that they finish and print their tables is checked; no timing is asserted.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+TIMEOUT_S = 300
+
+
+def run(script: str, *args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    # cwd: MuJoCo writes MUJOCO_LOG.TXT into the working directory
+    return subprocess.run(
+        [sys.executable, str(BENCHMARKS / script), *args],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+        cwd=cwd,
+    )
+
+
+def check(result: subprocess.CompletedProcess[str], *expected: str) -> None:
+    assert result.returncode == 0, f"exit code {result.returncode}\n{result.stderr[-4000:]}"
+    for text in expected:
+        assert text in result.stdout, f"{text!r} not in the output:\n{result.stdout}"
+
+
+def test_single_file_ppo_prints_its_json(tmp_path: Path) -> None:
+    result = run(
+        "single_file_ppo.py",
+        "--num-envs=2",
+        "--num-steps=32",
+        "--minibatch-size=32",
+        "--total-frames=128",
+        "--epochs=2",
+        "--delta=1.0",
+        "--threads=1",
+        cwd=tmp_path,
+    )
+    check(result)
+    out = json.loads(result.stdout.strip().splitlines()[-1])
+    assert out["frames"] == 128
+    assert out["gradient_steps"] == 2 * 2 * (64 // 32)
+    for key in ("wall_seconds", "fps", "collect_seconds", "update_seconds", "final_return"):
+        assert key in out
+
+
+def test_bench_end_to_end_smoke(tmp_path: Path) -> None:
+    result = run("bench_end_to_end.py", "--smoke", "--with-train", cwd=tmp_path)
+    check(
+        result,
+        "machine:",
+        "implementation",
+        "collect s",
+        "update s",
+        "fps ratio",
+        "single-file",
+        "train()",
+    )
+
+
+def test_bench_collection_smoke(tmp_path: Path) -> None:
+    result = run("bench_collection.py", "--smoke", cwd=tmp_path)
+    check(result, "machine:", "collector fps", "sync random fps", "collector / 1 env random")
+
+
+def test_bench_loss_quick(tmp_path: Path) -> None:
+    result = run("bench_loss.py", "--quick", cwd=tmp_path)
+    check(
+        result,
+        "machine:",
+        "SDClipPPOLoss(delta=1.0) / ClipPPOLoss",
+        "SDESPOLoss(delta=0.25) / PPOLoss",
+        "paired ratio",
+        "SDTRPOLoss.update_actor",
+    )

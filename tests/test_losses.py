@@ -97,6 +97,8 @@ def test_sd_ppo_matches_hand_equations(distribution, side):
         atol=1e-5,
         rtol=1e-4,
     )
+    kept_r = r[keep]
+    torch.testing.assert_close(out["ESS"], kept_r.sum() ** 2 / (kept_r.numel() * (kept_r**2).sum()))
     clipped = ((r < 1 - EPS) | (r > 1 + EPS))[keep].float().mean()
     torch.testing.assert_close(out["clip_fraction"], clipped)
 

@@ -142,3 +142,79 @@ def per_sample_kl(
         return d.kl_divergence(old_dist, new_dist)
     except NotImplementedError:
         return log_ratio.exp() - 1 - log_ratio
+
+
+@torch.no_grad()
+def dropout_diagnostics(
+    log_ratio: torch.Tensor,
+    valid: torch.Tensor | None,
+    kept: torch.Tensor | None,
+    *,
+    over_valid: dict[str, torch.Tensor] | None = None,
+    over_kept: dict[str, torch.Tensor] | None = None,
+    surrogate: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """The per-step diagnostics of sample dropout, in a few fused reductions.
+
+    With ``r = exp(log_ratio)``, ``valid`` the valid samples and ``kept`` the kept ones (each
+    ``None`` for "every sample"; ``kept=None`` means the valid ones):
+
+    * ``kept_fraction`` = ``sum(kept) / sum(valid)``;
+    * ``ratio_mean_bias`` = ``mean_valid(r) - 1`` and ``ratio_deviation`` = ``mean_valid(|r-1|)``;
+    * ``ratio_max``, ``ratio_min`` over the kept samples (``-inf``/``+inf`` when none is kept);
+    * ``ESS``: :func:`effective_sample_size` of the kept weights;
+    * ``surrogate_variance`` = ``mean_kept(x^2) - mean_kept(x)^2`` of the per-sample surrogate
+      ``x`` when given;
+    * the mean over valid samples of each entry of ``over_valid``, and over kept samples of each
+      entry of ``over_kept``, under its own name.
+
+    Examples:
+        >>> import torch
+        >>> log_ratio = torch.tensor([1.0, 1.5, 3.0]).log()
+        >>> kept = torch.tensor([True, True, False])
+        >>> out = dropout_diagnostics(log_ratio, None, kept)
+        >>> {k: round(float(v), 4) for k, v in out.items()}  # doctest: +NORMALIZE_WHITESPACE
+        {'kept_fraction': 0.6667, 'ratio_mean_bias': 0.8333, 'ratio_deviation': 0.8333,
+         'ratio_max': 1.5, 'ratio_min': 1.0, 'ESS': 0.9615}
+    """
+    ratio = log_ratio.exp()
+    kept = valid if kept is None else kept
+    valid_names = ["ratio_mean_bias", "ratio_deviation", *(over_valid or {})]
+    valid_values = [
+        ratio,
+        (ratio - 1).abs(),
+        *(v.expand_as(ratio) for v in (over_valid or {}).values()),
+    ]
+    valid_sums = _select(
+        torch.stack(valid_values, -1), None if valid is None else valid.unsqueeze(-1)
+    )
+    valid_count = mask_count(ratio, valid)
+    valid_means = valid_sums.flatten(0, -2).sum(0) / valid_count.clamp_min(1)
+
+    kept_names = [*(over_kept or {})]
+    kept_values = [*(v.expand_as(ratio) for v in (over_kept or {}).values())]
+    if surrogate is not None:
+        kept_values += [surrogate, surrogate * surrogate]
+    kept_sums = torch.zeros(0, dtype=ratio.dtype, device=ratio.device)
+    if kept_values:
+        kept_sums = _select(
+            torch.stack(kept_values, -1), None if kept is None else kept.unsqueeze(-1)
+        )
+        kept_sums = kept_sums.flatten(0, -2).sum(0)
+    kept_count = mask_count(ratio, kept)
+    kept_means = kept_sums / kept_count.clamp_min(1)
+
+    out = {
+        "kept_fraction": kept_count / valid_count.clamp_min(1),
+        "ratio_mean_bias": valid_means[0] - 1,
+        "ratio_deviation": valid_means[1],
+        **{name: valid_means[2 + i] for i, name in enumerate(valid_names[2:])},
+        "ratio_max": masked_max(ratio, kept),
+        "ratio_min": masked_min(ratio, kept),
+        "ESS": effective_sample_size(log_ratio, kept),
+        **{name: kept_means[i] for i, name in enumerate(kept_names)},
+    }
+    if surrogate is not None:
+        mean, mean_square = kept_means[-2], kept_means[-1]
+        out["surrogate_variance"] = (mean_square - mean * mean).clamp_min(0)
+    return out

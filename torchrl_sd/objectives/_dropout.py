@@ -27,15 +27,7 @@ from torchrl_sd.masks import (
     check_threshold,
     ratio_dropout_mask,
 )
-from torchrl_sd.stats import (
-    effective_sample_size,
-    mask_count,
-    masked_max,
-    masked_mean,
-    masked_min,
-    masked_standardize,
-    masked_variance,
-)
+from torchrl_sd.stats import dropout_diagnostics, masked_mean, masked_standardize
 
 DIAGNOSTIC_KEYS: tuple[str, ...] = (
     "kept_fraction",
@@ -206,9 +198,9 @@ class SampleDropoutLossMixin:
         advantage: torch.Tensor,
         kept: torch.Tensor | None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Per-sample surrogate ``r * A`` to maximise, and its extra diagnostics.
+        """Per-sample surrogate ``r * A`` to maximise, and extra per-sample diagnostics.
 
-        ``kept`` marks the samples the diagnostics are taken over (``None``: every sample).
+        The diagnostics are averaged over the kept samples (``kept``, ``None``: every sample).
         """
         log_behaviour_weight = log_weight if log_is_weight is None else log_weight + log_is_weight
         return log_behaviour_weight.exp() * advantage, {}
@@ -224,23 +216,6 @@ class SampleDropoutLossMixin:
             return self._reduce_loss(torch.where(kept, loss, 0), tensordict).squeeze(-1)
         return self._reduce_loss(loss, tensordict, mask=kept).squeeze(-1)
 
-    @staticmethod
-    @torch.no_grad()
-    def _ratio_diagnostics(
-        log_weight: torch.Tensor, valid: torch.Tensor | None, kept: torch.Tensor | None
-    ) -> dict[str, torch.Tensor]:
-        """The ratio diagnostics: range over kept samples, bias and deviation over all."""
-        ratio = log_weight.detach().exp()
-        kept = valid if kept is None else kept
-        valid_count = mask_count(ratio, valid)
-        return {
-            "kept_fraction": mask_count(ratio, kept) / valid_count.clamp_min(1),
-            "ratio_max": masked_max(ratio, kept),
-            "ratio_min": masked_min(ratio, kept),
-            "ratio_mean_bias": masked_mean(ratio, valid) - 1,
-            "ratio_deviation": masked_mean((ratio - 1).abs(), valid),
-        }
-
     @torch.no_grad()
     def ratio_statistics(self, tensordict: TensorDictBase) -> TensorDict:
         """Ratio diagnostics of the current policy on ``tensordict``, without gradient.
@@ -252,7 +227,8 @@ class SampleDropoutLossMixin:
 
         Returns:
             A TensorDict with ``kept_fraction``, ``ratio_max``, ``ratio_min``,
-            ``ratio_mean_bias`` and ``ratio_deviation``.
+            ``ratio_mean_bias``, ``ratio_deviation`` and ``ESS``
+            (see :func:`~torchrl_sd.stats.dropout_diagnostics`).
         """
         log_weight, _, _, log_is_weight = self._log_weight(
             tensordict, adv_shape=tensordict.batch_size
@@ -265,7 +241,7 @@ class SampleDropoutLossMixin:
         if keep is not None:
             kept = self._expand_loss_mask(keep.bool(), log_weight)
             kept = kept if valid is None else kept & valid
-        return TensorDict(self._ratio_diagnostics(log_weight, valid, kept))
+        return TensorDict(dropout_diagnostics(log_weight, valid, kept))
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -319,15 +295,17 @@ class SampleDropoutLossMixin:
             if explained_variance is not None:
                 td_out.set("explained_variance", explained_variance)
 
-        with torch.no_grad():
-            log_behaviour_weight = (
-                log_weight if log_is_weight is None else log_weight + log_is_weight
+        log_behaviour_weight = log_weight if log_is_weight is None else log_weight + log_is_weight
+        td_out.update(
+            dropout_diagnostics(
+                log_behaviour_weight.detach(),
+                valid,
+                kept,
+                over_valid={"kl_approx": kl_approx.detach()},
+                over_kept=surrogate_diagnostics,
+                surrogate=gain.detach(),
             )
-            td_out.update(self._ratio_diagnostics(log_behaviour_weight, valid, kept))
-            td_out.update(surrogate_diagnostics)
-            td_out.set("surrogate_variance", masked_variance(gain.detach(), kept_or_valid))
-            td_out.set("kl_approx", masked_mean(kl_approx.detach(), valid))
-            td_out.set("ESS", effective_sample_size(log_behaviour_weight, kept_or_valid))
+        )
         self._clear_weakrefs(
             tensordict,
             td_out,

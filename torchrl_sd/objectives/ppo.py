@@ -12,7 +12,6 @@ from torchrl.objectives import ClipPPOLoss
 
 from torchrl_sd.masks import OnEmpty, Side
 from torchrl_sd.objectives._dropout import RatioDropoutLossMixin
-from torchrl_sd.stats import masked_mean
 
 
 class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
@@ -130,11 +129,11 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
         advantage: torch.Tensor,
         kept: torch.Tensor | None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``min(r A, clip(r, 1-eps, 1+eps) A)``; the clip fraction is over the kept samples."""
+        """``min(r A, clip(r, 1-eps, 1+eps) A)``; which samples are clipped, for ``clip_fraction``."""
         clipped_log_weight = log_weight.clamp(*self._clip_bounds)
         clipped = clipped_log_weight != log_weight
         if log_is_weight is not None:
             log_weight = log_weight + log_is_weight
             clipped_log_weight = clipped_log_weight + log_is_weight
         gain = torch.minimum(log_weight.exp() * advantage, clipped_log_weight.exp() * advantage)
-        return gain, {"clip_fraction": masked_mean(clipped.to(gain.dtype), kept)}
+        return gain, {"clip_fraction": clipped.to(gain.dtype).detach()}

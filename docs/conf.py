@@ -39,6 +39,7 @@ _LIBRARY_BASES = [
     "Module",
     "Transform",
     "TrainerHookBase",
+    "EnvBase",
     "object",
 ]
 autodoc_default_options = {

@@ -43,6 +43,7 @@ from torchrl_sd.run_files import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
     METRIC_COLUMNS,
+    SUMMARY_FILE,
     MetricsWriter,
     atomic_torch_save,
     read_summary,
@@ -313,6 +314,10 @@ def main(cfg: DictConfig) -> None:
     if cfg.resume and summary is not None and summary["status"] == "completed":
         print(f"{run_dir} already completed; nothing to do", file=sys.stderr)
         return
+    if not cfg.resume:
+        # starting over: nothing of the previous run may outlive it in this directory
+        for stale in (run_dir / SUMMARY_FILE, run_dir / CHECKPOINT_FILE):
+            stale.unlink(missing_ok=True)
     OmegaConf.save(cfg, run_dir / CONFIG_FILE, resolve=True)
     identity = {"algo": cfg.algo.name, "env": cfg.env.name, "seed": cfg.seed}
     try:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import re
 import shutil
 import sys
@@ -127,7 +128,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         print(f"resuming {run_dir} from iteration {iteration} ({frames} frames)", file=sys.stderr)
     metrics = MetricsWriter(run_dir, keep_iterations=iteration if iteration else None)
 
-    remaining = (cfg.total_frames // algo.frames_per_batch) * algo.frames_per_batch - frames
+    # whole batches only: the budget is rounded down, and the last batch is the final iteration
+    final_frames = (cfg.total_frames // algo.frames_per_batch) * algo.frames_per_batch
+    remaining = final_frames - frames
     collector = make_collector(cfg, env, actor, max(remaining, algo.frames_per_batch), device)
     progress = tqdm(total=cfg.total_frames, initial=frames, unit="frame", disable=not cfg.progress)
     recent_return = math.nan
@@ -206,14 +209,14 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         if cfg.eval.interval_frames and (
             frames // cfg.eval.interval_frames
             > (frames - batch.numel()) // cfg.eval.interval_frames
-            or frames >= cfg.total_frames
+            or frames >= final_frames
         ):
             row["eval_return"] = evaluate(cfg, actor, env, iteration)
         metrics.write(row)
         for key, value in row.items():
             if value is not None and key not in ("iteration", "frames"):
                 logger.log_scalar(key, value, step=frames)
-        if iteration % cfg.checkpoint.interval_iterations == 0 or frames >= cfg.total_frames:
+        if iteration % cfg.checkpoint.interval_iterations == 0 or frames >= final_frames:
             atomic_torch_save(
                 {
                     "iteration": iteration,
@@ -258,6 +261,9 @@ def make_logger(cfg: DictConfig, run_dir: Path) -> Any:
     kwargs: dict[str, Any] = {}
     if backend == "wandb":
         kwargs = {"project": cfg.logger.project, "offline": cfg.logger.mode == "offline"}
+        if cfg.logger.mode == "offline":
+            # wandb 0.31 ignores TorchRL's offline flag without this
+            os.environ.setdefault("WANDB_MODE", "offline")
     return get_logger(backend, logger_name=str(run_dir), experiment_name="logs", **kwargs)
 
 

@@ -1,4 +1,4 @@
 defaults:
-  - mujoco_base
+  - /env_family@_here_: mujoco
   - _self_
 name: HumanoidStandup-v5

@@ -1,4 +1,4 @@
 defaults:
-  - dmc_base
+  - /env_family@_here_: dmc
   - _self_
 name: walker-walk

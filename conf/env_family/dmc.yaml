@@ -1,4 +1,4 @@
-# Settings shared by the DeepMind Control Suite tasks (not a task itself); id is domain-task.
+# Settings shared by the DeepMind Control Suite tasks (conf/env/*.yaml take them as defaults); a task's name is domain-task.
 family: dmc
 num_envs: 1
 total_frames: 1000000

@@ -1,4 +1,4 @@
-# Settings shared by the Gymnasium MuJoCo tasks (not a task itself).
+# Settings shared by the Gymnasium MuJoCo tasks (conf/env/*.yaml take them as defaults).
 family: mujoco
 num_envs: 1
 total_frames: 1000000

@@ -10,22 +10,26 @@ unchanged. Given the same random state it yields the same batches as TorchRL's c
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 
 import torch
 from tensordict import TensorDict
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from torchrl.modules import IndependentNormal
 
 from torchrl_sd.envs.vector_env import SimulatorVectorEnv
 
 PolicySampler = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 def policy_sampler(actor: ProbabilisticTensorDictSequential) -> PolicySampler:
     """``observation -> (action, log_prob)``, sampling like the actor under ``RANDOM`` exploration.
 
     For an actor made of one TensorDict module over ``"observation"`` and its distribution, the
-    network is called directly; any other actor is called through TensorDicts.
+    network is called directly (and a plain ``IndependentNormal`` is sampled without building
+    distribution objects); any other actor is called through TensorDicts.
     """
     network, distribution = actor.module[0], actor.module[-1]
     direct = (
@@ -51,15 +55,30 @@ def policy_sampler(actor: ProbabilisticTensorDictSequential) -> PolicySampler:
     argument_of = dict(zip(distribution.in_keys, distribution.dist_keys, strict=True))
     distribution_class, kwargs = distribution.distribution_class, distribution.distribution_kwargs
 
-    def sample(observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def parameters_of(observation: torch.Tensor) -> dict[str, torch.Tensor]:
         outputs = module(observation)
         outputs = outputs if isinstance(outputs, tuple) else (outputs,)
-        parameters = {argument_of[key]: value for key, value in zip(out_keys, outputs, strict=True)}
-        dist = distribution_class(**parameters, **kwargs)
+        return {argument_of[key]: value for key, value in zip(out_keys, outputs, strict=True)}
+
+    def sample(observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dist = distribution_class(**parameters_of(observation), **kwargs)
         action = dist.rsample() if dist.has_rsample else dist.sample()
         return action, dist.log_prob(action)
 
-    return sample
+    plain_gaussian = distribution_class is IndependentNormal and not kwargs.get("tanh_loc", False)
+    if not plain_gaussian or kwargs.get("event_dim", 1) != 1:
+        return sample
+
+    def sample_gaussian(observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # IndependentNormal's rsample and log_prob, op for op (so the very same numbers) without
+        # building distribution objects, which is most of a step's cost for a small policy
+        parameters = parameters_of(observation)
+        loc, scale = torch.broadcast_tensors(parameters["loc"], parameters["scale"])
+        action = loc + torch.empty_like(loc).normal_() * scale
+        log_prob = -((action - loc) ** 2) / (2 * scale**2) - scale.log() - _LOG_SQRT_2PI
+        return action, log_prob.sum(-1)
+
+    return sample_gaussian
 
 
 class SimulatorCollector:

@@ -1,24 +1,19 @@
 """End-to-end frames per second: the recipe's SD-PPO pipeline vs the single-file PyTorch PPO.
 
     python benchmarks/bench_end_to_end.py                 # 3 settings x 2 implementations x 3
-    python benchmarks/bench_end_to_end.py --with-train    # also the real recipes/train.py train()
     python benchmarks/bench_end_to_end.py --smoke         # a few seconds, for CI
 
 For each setting (1 env, minibatch 64; 1 env, minibatch 512, the paper's PPO; 8 envs x 256 steps,
 minibatch 512) it trains SD-PPO (delta 1.0) on HalfCheetah-v5 for ``--frames`` frames with
 
-* ``recipe``: the pieces of ``recipes/train.py`` built from the recipe's own configuration
-  (``conf/``, composed by Hydra with ``algo=sd_ppo env=halfcheetah``): ``make_env``,
-  ``make_agent``, ``make_loss``, ``SimulatorCollector``, ``GAE``, a ``TensorDictReplayBuffer``
-  over a ``LazyTensorStorage`` with ``SamplerWithoutReplacement``, and the recipe's update loop
-  (learning-rate decay, K epochs of minibatches, gradient clipping, the per-iteration averages
-  and finiteness check), timed so that collection and update are measured apart;
+* ``recipe``: the recipe's own ``train`` function (``recipes/train.py``, its configuration composed
+  by Hydra from ``conf/`` with ``algo=sd_ppo env=halfcheetah``; metrics file, logger and
+  checkpoints included, evaluation off), with its collector wrapped in a timer so that collection
+  and update are measured apart;
 * ``single-file``: ``benchmarks/single_file_ppo.py`` with the same hyperparameters, networks,
   environments, frames and gradient steps, and ``--no-clip-action``: the recipe leaves the action
   bounds to the simulator, and HalfCheetah's control cost is computed on the action it is given,
-  so CleanRL's ClipAction would change the rewards (it costs a few microseconds a step);
-* ``train()`` (``--with-train``): the recipe's own ``train`` function (metrics file, logger and
-  checkpoints included, evaluation off) with its collector wrapped in a timer.
+  so CleanRL's ClipAction would change the rewards (it costs a few microseconds a step).
 
 Each run is a fresh Python process with one torch thread; the implementations alternate order
 from one repeat to the next, and the table gives medians over ``--repeats``. Collection is the
@@ -111,117 +106,6 @@ def recipe_config(
         return compose(config_name="config", overrides=overrides)
 
 
-def time_recipe_pipeline(cfg: Any) -> dict[str, Any]:
-    """Train with the recipe's pieces and update loop; time collection and update apart."""
-    import torch
-    from tensordict import TensorDict
-    from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
-    from torchrl.objectives.value import GAE
-
-    from torchrl_sd import EarlyStopOnRatioDeviation
-    from torchrl_sd.agents import make_agent
-    from torchrl_sd.config import make_loss, resolve_device, validate_config
-    from torchrl_sd.envs import make_env
-
-    recipe = load_recipe()
-    validate_config(cfg)
-    algo = cfg.algo
-    if algo.family == "trpo":
-        raise ValueError("the timed pipeline covers the PPO family (ppo, sd_ppo, espo, ...)")
-    torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    device = resolve_device(cfg.device)
-    env = make_env(
-        cfg.env.family, cfg.env.name, seed=cfg.seed, num_envs=cfg.num_envs, gamma=algo.gamma
-    )
-    actor, critic = make_agent(env)
-    actor, critic = actor.to(device), critic.to(device)
-    loss = make_loss(algo, actor, critic)
-    advantage_module = GAE(
-        gamma=algo.gamma, lmbda=algo.lmbda, value_network=critic, average_gae=False
-    )
-    optimizer = torch.optim.Adam(loss.parameters(), lr=algo.lr, eps=algo.adam_eps)
-    stopper = (
-        EarlyStopOnRatioDeviation(algo.early_stop_delta, loss_module=loss)
-        if algo.early_stop_delta is not None
-        else None
-    )
-    buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(algo.frames_per_batch, device=device),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=algo.minibatch_size,
-    )
-    total_frames = (cfg.total_frames // algo.frames_per_batch) * algo.frames_per_batch
-    collector = recipe.make_collector(cfg, env, actor, total_frames, device)
-
-    frames = iteration = gradient_steps = 0
-    collect_seconds = update_seconds = gae_seconds = 0.0
-    kept_fractions: list[float] = []
-    returns: list[float] = []
-    started = time.perf_counter()
-    batches = iter(collector)
-    while True:
-        t0 = time.perf_counter()
-        batch = next(batches, None)
-        t1 = time.perf_counter()
-        if batch is None:
-            break
-        iteration += 1
-        frames += batch.numel()
-        if algo.lr_decay == "linear":
-            for group in optimizer.param_groups:
-                group["lr"] = algo.lr * (1 - (frames - batch.numel()) / cfg.total_frames)
-        with torch.no_grad():
-            advantage_module(batch)
-        flat = batch.reshape(-1)
-        t2 = time.perf_counter()
-        buffer.empty()
-        buffer.extend(flat)
-        outputs: list[TensorDict] = []
-        if stopper is not None:
-            stopper.reset()
-        for _epoch in range(algo.epochs):
-            for _ in range(algo.frames_per_batch // algo.minibatch_size):
-                minibatch = buffer.sample()
-                out = loss(minibatch)
-                total = out["loss_objective"] + out["loss_critic"] + out.get("loss_entropy", 0.0)
-                optimizer.zero_grad()
-                total.backward()
-                torch.nn.utils.clip_grad_norm_(loss.parameters(), algo.max_grad_norm)
-                optimizer.step()
-                outputs.append(out.detach())
-                if stopper is not None and stopper.after_step(minibatch):
-                    break
-            if stopper is not None and stopper.stopped:
-                break
-        averages = recipe.mean_of(outputs)
-        recipe.check_finite(iteration, TensorDict(averages), loss)
-        done = batch["next", "done"]
-        returns.extend(batch["next", "episode_return"][done].tolist())
-        t3 = time.perf_counter()
-        collect_seconds += t1 - t0
-        gae_seconds += t2 - t1
-        update_seconds += t3 - t1
-        gradient_steps += len(outputs)
-        kept_fractions.append(averages["kept_fraction"])
-    wall = time.perf_counter() - started
-    collector.shutdown()
-    return {
-        "implementation": "recipe",
-        "frames": frames,
-        "wall_seconds": wall,
-        "fps": frames / wall,
-        "collect_seconds": collect_seconds,
-        "update_seconds": update_seconds,
-        "gae_seconds": gae_seconds,
-        "gradient_steps": gradient_steps,
-        "iterations": iteration,
-        "kept_fraction": sum(kept_fractions) / len(kept_fractions),
-        "final_return": sum(returns[-10:]) / len(returns[-10:]) if returns else None,
-        "episodes_in_final_return": len(returns[-10:]),
-    }
-
-
 class TimedCollector:
     """Wrap a collector and add up the time spent producing its batches."""
 
@@ -244,8 +128,10 @@ class TimedCollector:
         self.collector.shutdown()
 
 
-def time_recipe_train(cfg: Any) -> dict[str, Any]:
+def time_recipe(cfg: Any) -> dict[str, Any]:
     """Run the recipe's own ``train`` (in a scratch run directory) with a timed collector."""
+    from torchrl_sd.run_files import read_metrics
+
     recipe = load_recipe()
     build = recipe.make_collector
     timed: list[TimedCollector] = []
@@ -259,16 +145,17 @@ def time_recipe_train(cfg: Any) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as run_dir:
         result = recipe.train(cfg, Path(run_dir))
         metrics = recipe.final_summary(Path(run_dir))
+        gradient_steps = sum(int(row["optimizer_steps"]) for row in read_metrics(run_dir))
     wall = result["wall_time"]
     collect = timed[0].seconds
     return {
-        "implementation": "train()",
+        "implementation": "recipe",
         "frames": result["frames"],
         "wall_seconds": wall,
         "fps": result["frames"] / wall,
         "collect_seconds": collect,
         "update_seconds": wall - collect,
-        "gradient_steps": None,
+        "gradient_steps": gradient_steps,
         "iterations": result["iterations"],
         "final_return": metrics["final_return"],
     }
@@ -449,23 +336,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--epochs", type=int, default=None, help="override K (default: 10)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--with-train", action="store_true", help="also time the recipe's own train()"
-    )
-    parser.add_argument(
         "--settings",
         default=None,
         help="comma-separated indices into the settings (0, 1, 2); default all",
     )
     parser.add_argument("--smoke", action="store_true", help="a tiny run that checks it works")
-    parser.add_argument("--worker", choices=["recipe", "train()"], help=argparse.SUPPRESS)
+    parser.add_argument("--worker", choices=["recipe"], help=argparse.SUPPRESS)
     parser.add_argument("--worker-setting", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
         setting = Setting(**json.loads(args.worker_setting))
         cfg = recipe_config(setting, args.frames, epochs=args.epochs, seed=args.seed)
-        timer = time_recipe_pipeline if args.worker == "recipe" else time_recipe_train
-        print(json.dumps(timer(cfg)))
+        print(json.dumps(time_recipe(cfg)))
         return
 
     settings = SETTINGS
@@ -473,7 +356,7 @@ def main(argv: list[str] | None = None) -> None:
         settings, args.frames, args.repeats, args.epochs = SMOKE_SETTINGS, 256, 1, 2
     elif args.settings is not None:
         settings = tuple(SETTINGS[int(i)] for i in args.settings.split(","))
-    implementations = ["recipe", "single-file"] + (["train()"] if args.with_train else [])
+    implementations = ["recipe", "single-file"]
     print_machine()
     print(
         f"SD-PPO (delta 1.0) on HalfCheetah-v5, {args.frames} frames per run, "

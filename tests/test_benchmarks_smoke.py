@@ -52,7 +52,7 @@ def test_single_file_ppo_prints_its_json(tmp_path: Path) -> None:
 
 
 def test_bench_end_to_end_smoke(tmp_path: Path) -> None:
-    result = run("bench_end_to_end.py", "--smoke", "--with-train", cwd=tmp_path)
+    result = run("bench_end_to_end.py", "--smoke", cwd=tmp_path)
     check(
         result,
         "machine:",
@@ -61,7 +61,7 @@ def test_bench_end_to_end_smoke(tmp_path: Path) -> None:
         "update s",
         "fps ratio",
         "single-file",
-        "train()",
+        "recipe",
     )
 
 

@@ -30,6 +30,26 @@ def test_running_mean_std_equals_the_statistics_of_the_whole_stream():
     np.testing.assert_allclose(rms.standardize(x, 10.0), expected, rtol=1e-6)
 
 
+def test_single_sample_update_is_the_batch_update_to_the_bit():
+    rng = np.random.default_rng(1)
+    fast, general = RunningMeanStd((3,)), RunningMeanStd((3,))
+    for x in rng.normal(2.0, 5.0, size=(50, 1, 3)):
+        fast.update(x)
+        # the batch update of Chan et al. written out, with batch mean x and batch variance 0
+        n = 1
+        batch_mean = x.sum(0) / n
+        batch_var = ((x - batch_mean) ** 2).sum(0) / n
+        delta = batch_mean - general.mean
+        total = general.count + n
+        general.mean = general.mean + delta * n / total
+        moment = general.var * general.count + batch_var * n
+        general.var = (moment + delta**2 * general.count * n / total) / total
+        general.count = total
+    np.testing.assert_array_equal(fast.mean, general.mean)
+    np.testing.assert_array_equal(fast.var, general.var)
+    assert fast.count == general.count
+
+
 def pooled_variance(samples: list[float], prior_count: float = 1e-4) -> float:
     """Variance of ``samples`` pooled with a prior of mean 0 and variance 1 (weight 1e-4)."""
     x = np.array(samples)

@@ -10,22 +10,136 @@ unchanged. Given the same random state it yields the same batches as TorchRL's c
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Iterator
+from typing import Any, Protocol
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import IndependentNormal
 
 from torchrl_sd.envs.vector_env import SimulatorVectorEnv
 
-PolicySampler = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
+class PolicySampler(Protocol):
+    """Samples actions one step at a time and gives their log-probabilities once per batch.
+
+    ``step(observation) -> (action, saved)``: the action and the tensors the log-probability is
+    computed from; ``log_prob(actions, saved)``: the log-probabilities of a batch of steps, from
+    the ``saved`` tensors stacked like the actions.
+    """
+
+    def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]: ...
+
+    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor: ...
+
+
+def module_chain(module: torch.nn.Module) -> Callable[[torch.Tensor], Any]:
+    """``module`` as a plain function: the ``forward`` of each leaf of nested ``nn.Sequential``.
+
+    Call it again after replacing a parameter object (``module.weight = nn.Parameter(...)``):
+    the parameters of ``nn.Linear`` leaves are bound when it is built.
+
+    Calling ``forward`` skips ``nn.Module.__call__``, whose hook checks cost more than the maths
+    of a small layer on one observation; a module with hooks (or with global hooks registered)
+    is called normally so the hooks still run.
+    """
+    leaves: list[Callable[[Any], Any]] = []
+
+    def flatten(m: torch.nn.Module) -> bool:
+        if m._forward_hooks or m._forward_pre_hooks:
+            return False
+        if type(m) is torch.nn.Sequential:
+            return all(flatten(child) for child in m)
+        # a Linear's forward looks its parameters up through nn.Module.__getattr__ at every
+        # call; bound once (optimizers and load_state_dict update them in place)
+        bound = m.forward
+        if type(m) is torch.nn.Linear:
+            bound = functools.partial(torch.nn.functional.linear, weight=m.weight, bias=m.bias)
+        leaves.append(bound)
+        return True
+
+    global_hooks = (
+        torch.nn.modules.module._global_forward_hooks
+        or torch.nn.modules.module._global_forward_pre_hooks
+    )
+    if global_hooks or not flatten(module):
+        return module
+
+    def chain(x: torch.Tensor) -> Any:
+        for forward in leaves:
+            x = forward(x)
+        return x
+
+    return chain
+
+
+class _TensorDictSampler:
+    """Any actor, called through TensorDicts under ``RANDOM`` exploration."""
+
+    def __init__(self, actor: ProbabilisticTensorDictSequential) -> None:
+        self.actor = actor
+
+    def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        with set_exploration_type(ExplorationType.RANDOM):
+            td = self.actor(TensorDict({"observation": observation}, observation.shape[:1]))
+        return td["action"], (td["action_log_prob"],)
+
+    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        return saved[0]
+
+
+class _DistributionSampler:
+    """The actor's network called directly, then its distribution class."""
+
+    def __init__(self, actor: ProbabilisticTensorDictSequential) -> None:
+        network, distribution = actor.module[0], actor.module[-1]
+        self.network = module_chain(network.module)
+        self.out_keys = list(network.out_keys)
+        self.argument_of = dict(zip(distribution.in_keys, distribution.dist_keys, strict=True))
+        self.distribution_class = distribution.distribution_class
+        self.kwargs = distribution.distribution_kwargs
+
+    def parameters_of(self, observation: torch.Tensor) -> dict[str, torch.Tensor]:
+        outputs = self.network(observation)
+        outputs = outputs if isinstance(outputs, tuple) else (outputs,)
+        return {self.argument_of[k]: v for k, v in zip(self.out_keys, outputs, strict=True)}
+
+    def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        dist = self.distribution_class(**self.parameters_of(observation), **self.kwargs)
+        action = dist.rsample() if dist.has_rsample else dist.sample()
+        return action, (dist.log_prob(action),)
+
+    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        return saved[0]
+
+
+class _GaussianSampler(_DistributionSampler):
+    """A plain ``IndependentNormal``: its ``rsample`` op for op, ``log_prob`` once per batch.
+
+    The same numbers as the distribution object, without building one at every step (most of a
+    step's cost for a small policy); the log-probabilities of a whole batch are one computation.
+    """
+
+    def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        parameters = self.parameters_of(observation)
+        loc, scale = torch.broadcast_tensors(parameters["loc"], parameters["scale"])
+        return loc + torch.empty_like(loc).normal_() * scale, (loc, scale)
+
+    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        loc, scale = saved
+        log_prob = -((action - loc) ** 2) / (2 * scale**2) - scale.log() - _LOG_SQRT_2PI
+        return log_prob.sum(-1)
+
+
 def policy_sampler(actor: ProbabilisticTensorDictSequential) -> PolicySampler:
-    """``observation -> (action, log_prob)``, sampling like the actor under ``RANDOM`` exploration.
+    """A :class:`PolicySampler` that samples like ``actor`` under ``RANDOM`` exploration.
 
     For an actor made of one TensorDict module over ``"observation"`` and its distribution, the
     network is called directly (and a plain ``IndependentNormal`` is sampled without building
@@ -38,47 +152,14 @@ def policy_sampler(actor: ProbabilisticTensorDictSequential) -> PolicySampler:
         and list(network.in_keys) == ["observation"]
     )
     if not direct:
-
-        def sample_through_tensordicts(
-            observation: torch.Tensor,
-        ) -> tuple[torch.Tensor, torch.Tensor]:
-            from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-            with set_exploration_type(ExplorationType.RANDOM):
-                td = actor(TensorDict({"observation": observation}, observation.shape[:1]))
-            return td["action"], td["action_log_prob"]
-
-        return sample_through_tensordicts
-
-    module = network.module
-    out_keys = list(network.out_keys)
-    argument_of = dict(zip(distribution.in_keys, distribution.dist_keys, strict=True))
-    distribution_class, kwargs = distribution.distribution_class, distribution.distribution_kwargs
-
-    def parameters_of(observation: torch.Tensor) -> dict[str, torch.Tensor]:
-        outputs = module(observation)
-        outputs = outputs if isinstance(outputs, tuple) else (outputs,)
-        return {argument_of[key]: value for key, value in zip(out_keys, outputs, strict=True)}
-
-    def sample(observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        dist = distribution_class(**parameters_of(observation), **kwargs)
-        action = dist.rsample() if dist.has_rsample else dist.sample()
-        return action, dist.log_prob(action)
-
-    plain_gaussian = distribution_class is IndependentNormal and not kwargs.get("tanh_loc", False)
-    if not plain_gaussian or kwargs.get("event_dim", 1) != 1:
-        return sample
-
-    def sample_gaussian(observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        # IndependentNormal's rsample and log_prob, op for op (so the very same numbers) without
-        # building distribution objects, which is most of a step's cost for a small policy
-        parameters = parameters_of(observation)
-        loc, scale = torch.broadcast_tensors(parameters["loc"], parameters["scale"])
-        action = loc + torch.empty_like(loc).normal_() * scale
-        log_prob = -((action - loc) ** 2) / (2 * scale**2) - scale.log() - _LOG_SQRT_2PI
-        return action, log_prob.sum(-1)
-
-    return sample_gaussian
+        return _TensorDictSampler(actor)
+    kwargs = distribution.distribution_kwargs
+    plain_gaussian = (
+        distribution.distribution_class is IndependentNormal
+        and not kwargs.get("tanh_loc", False)
+        and kwargs.get("event_dim", 1) == 1
+    )
+    return _GaussianSampler(actor) if plain_gaussian else _DistributionSampler(actor)
 
 
 class SimulatorCollector:
@@ -119,7 +200,7 @@ class SimulatorCollector:
                 f"frames_per_batch={frames_per_batch} is not a multiple of num_envs={num_envs}."
             )
         self.env = env
-        self.sample = policy_sampler(actor)
+        self.sampler = policy_sampler(actor)
         self.frames_per_batch = frames_per_batch
         self.total_frames = total_frames
         self.device = torch.device(device)
@@ -137,13 +218,11 @@ class SimulatorCollector:
     def _rollout(self, observation: torch.Tensor) -> tuple[TensorDict, torch.Tensor]:
         env, device = self.env, self.device
         steps = self.frames_per_batch // env.batch_size[0]
-        columns: dict[str, list[torch.Tensor]] = {
+        observations, next_observations, actions, saved = [], [], [], []
+        # per-step NumPy outputs of the simulators, turned into tensors once per batch
+        arrays: dict[str, list[np.ndarray]] = {
             key: []
             for key in (
-                "observation",
-                "action",
-                "action_log_prob",
-                "next_observation",
                 "reward",
                 "done",
                 "terminated",
@@ -153,27 +232,35 @@ class SimulatorCollector:
             )
         }
         for _ in range(steps):
-            action, log_prob = self.sample(observation.to(device))
+            action, saved_for_log_prob = self.sampler.step(observation.to(device))
             reward, done, terminated, truncated = env.step_simulators(env.actions_to_numpy(action))
             next_observation = env.observation()
             episode_return, episode_length = env.episode_statistics()
-            columns["observation"].append(observation)
-            columns["action"].append(action)
-            columns["action_log_prob"].append(log_prob)
-            columns["next_observation"].append(next_observation)
-            columns["reward"].append(torch.from_numpy(reward))
-            columns["done"].append(torch.from_numpy(done))
-            columns["terminated"].append(torch.from_numpy(terminated))
-            columns["truncated"].append(torch.from_numpy(truncated))
-            columns["episode_return"].append(torch.from_numpy(episode_return.astype("float32")))
-            columns["episode_length"].append(torch.from_numpy(episode_length.copy()))
+            observations.append(observation)
+            actions.append(action)
+            saved.append(saved_for_log_prob)
+            next_observations.append(next_observation)
+            arrays["reward"].append(reward)
+            arrays["done"].append(done)
+            arrays["terminated"].append(terminated)
+            arrays["truncated"].append(truncated)
+            arrays["episode_return"].append(episode_return.astype(np.float32))
+            arrays["episode_length"].append(episode_length.copy())
             if done.any():
                 env.reset_simulators(done)
                 reset = torch.from_numpy(done).view(-1, *(1,) * (next_observation.ndim - 1))
                 observation = torch.where(reset, env.observation(), next_observation)
             else:
                 observation = next_observation
-        stacked = {key: torch.stack(values, 1).to(device) for key, values in columns.items()}
+        stacked = {
+            key: torch.from_numpy(np.stack(values, 1)).to(device) for key, values in arrays.items()
+        }
+        stacked["observation"] = torch.stack(observations, 1).to(device)
+        stacked["next_observation"] = torch.stack(next_observations, 1).to(device)
+        stacked["action"] = torch.stack(actions, 1)
+        stacked["action_log_prob"] = self.sampler.log_prob(
+            stacked["action"], tuple(torch.stack(column, 1) for column in zip(*saved, strict=True))
+        )
         n = env.batch_size[0]
 
         def flag(key: str) -> torch.Tensor:

@@ -7,6 +7,11 @@ import numpy as np
 EPSILON = 1e-8
 
 
+def _clip(x: np.ndarray, bound: float | None) -> np.ndarray:
+    """``np.clip(x, -bound, bound)`` (no clip for ``None``) in two ufuncs, without its wrappers."""
+    return x if bound is None else np.minimum(np.maximum(x, -bound), bound)
+
+
 class RunningMeanStd:
     """Running mean and variance of a stream of batches (the parallel update of Chan et al.).
 
@@ -33,6 +38,14 @@ class RunningMeanStd:
         """Fold a batch (first dimension = samples) into the statistics."""
         # plain arithmetic: np.mean/np.var cost more than the maths on one env's batch
         batch_count = batch.shape[0]
+        if batch_count == 1:
+            # the general update with batch_mean = x and batch_var = 0, to the same bits
+            delta = batch[0] - self.mean
+            total = self.count + 1
+            self.mean = self.mean + delta / total
+            self.var = (self.var * self.count + delta**2 * self.count / total) / total
+            self.count = total
+            return
         batch_mean = batch.sum(0) / batch_count
         centred = batch - batch_mean
         batch_var = (centred * centred).sum(0) / batch_count
@@ -46,12 +59,12 @@ class RunningMeanStd:
     def standardize(self, x: np.ndarray, clip: float | None) -> np.ndarray:
         """``clip((x - mean) / sqrt(var + 1e-8), -clip, clip)`` as float32."""
         y = (x - self.mean) / np.sqrt(self.var + EPSILON)
-        return (y if clip is None else np.clip(y, -clip, clip)).astype(np.float32)
+        return _clip(y, clip).astype(np.float32)
 
     def scale(self, x: np.ndarray, clip: float | None) -> np.ndarray:
         """``clip(x / sqrt(var + 1e-8), -clip, clip)`` as float32 (no centring: reward scaling)."""
         y = x / np.sqrt(self.var + EPSILON)
-        return (y if clip is None else np.clip(y, -clip, clip)).astype(np.float32)
+        return _clip(y, clip).astype(np.float32)
 
     def state_dict(self) -> dict[str, np.ndarray | float]:
         """The statistics, copied."""

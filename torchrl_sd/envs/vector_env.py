@@ -25,6 +25,29 @@ from torchrl_sd.envs.simulators import Simulator
 RewardTransform = Literal["scale", "sign", "none"]
 
 
+class _RunningEpisodes:
+    """The per-step state of the running episodes.
+
+    A plain object: an attribute set on a TorchRL ``EnvBase`` goes through its ``__setattr__``,
+    which costs microseconds, and these are set at every step.
+    """
+
+    __slots__ = (
+        "raw_observation",
+        "discounted_return",
+        "episode_return",
+        "episode_length",
+        "resume_pending",
+    )
+
+    def __init__(self, num_envs: int) -> None:
+        self.raw_observation: np.ndarray | None = None
+        self.discounted_return = np.zeros(num_envs)
+        self.episode_return = np.zeros(num_envs)
+        self.episode_length = np.zeros(num_envs, dtype=np.int64)
+        self.resume_pending = False
+
+
 class SimulatorVectorEnv(EnvBase):
     """``num_envs`` simulators stepped together as one TorchRL env of batch size ``[num_envs]``.
 
@@ -67,11 +90,7 @@ class SimulatorVectorEnv(EnvBase):
         self.update_statistics = True
         self.observation_rms = RunningMeanStd(first.observation_shape)
         self.return_rms = RunningMeanStd(())
-        self._discounted_return = np.zeros(num_envs)
-        self._episode_return = np.zeros(num_envs)
-        self._episode_length = np.zeros(num_envs, dtype=np.int64)
-        self._raw_observation: np.ndarray | None = None
-        self._resume_pending = False
+        self._running = _RunningEpisodes(num_envs)
         self._make_specs(first, num_envs)
 
     def _make_specs(self, simulator: Simulator, num_envs: int) -> None:
@@ -122,22 +141,22 @@ class SimulatorVectorEnv(EnvBase):
             return np.sign(raw)
         if self.reward_transform == "none":
             return raw
-        self._discounted_return = self._discounted_return * self.gamma + raw
+        self._running.discounted_return = self._running.discounted_return * self.gamma + raw
         if self.update_statistics:
-            self.return_rms.update(self._discounted_return)
-        self._discounted_return[done] = 0.0
+            self.return_rms.update(self._running.discounted_return)
+        self._running.discounted_return[done] = 0.0
         return self.return_rms.scale(raw, self.clip)
 
     def _output(
         self, done: np.ndarray, terminated: np.ndarray, truncated: np.ndarray
     ) -> TensorDict:
         n = self.batch_size[0]
-        episode_return = torch.from_numpy(self._episode_return.astype(np.float32))
+        episode_return = torch.from_numpy(self._running.episode_return.astype(np.float32))
         return TensorDict(
             {
                 "observation": self.observation(),
                 "episode_return": episode_return.view(n, 1),
-                "episode_length": torch.from_numpy(self._episode_length.copy()).view(n, 1),
+                "episode_length": torch.from_numpy(self._running.episode_length.copy()).view(n, 1),
                 "done": torch.from_numpy(done).view(n, 1),
                 "terminated": torch.from_numpy(terminated).view(n, 1),
                 "truncated": torch.from_numpy(truncated).view(n, 1),
@@ -150,49 +169,49 @@ class SimulatorVectorEnv(EnvBase):
 
     def observation(self) -> torch.Tensor:
         """The current observations, normalised, on the env's device."""
-        return self._observation(self._raw_observation)
+        return self._observation(self._running.raw_observation)
 
     def episode_statistics(self) -> tuple[np.ndarray, np.ndarray]:
         """Undiscounted return and length of each simulator's running (or just ended) episode."""
-        return self._episode_return, self._episode_length
+        return self._running.episode_return, self._running.episode_length
 
     def reset_simulators(self, flags: np.ndarray | None = None) -> None:
         """Reset the flagged simulators (all when ``None``).
 
         Right after :meth:`set_state` the first call does nothing: the restored episodes go on.
         """
-        if self._resume_pending:
-            self._resume_pending = False
+        if self._running.resume_pending:
+            self._running.resume_pending = False
             return
         n = self.batch_size[0]
         flags = np.ones(n, dtype=bool) if flags is None else flags
         fresh = [self.simulators[i].reset() for i in np.flatnonzero(flags)]
         if not fresh:
             return
-        if self._raw_observation is None:
-            self._raw_observation = np.stack(fresh)
+        if self._running.raw_observation is None:
+            self._running.raw_observation = np.stack(fresh)
         else:
-            self._raw_observation = self._raw_observation.copy()
-            self._raw_observation[flags] = np.stack(fresh)
-        self._episode_return[flags] = 0.0
-        self._episode_length[flags] = 0
+            self._running.raw_observation = self._running.raw_observation.copy()
+            self._running.raw_observation[flags] = np.stack(fresh)
+        self._running.episode_return[flags] = 0.0
+        self._running.episode_length[flags] = 0
         if self.normalize_observations and self.update_statistics:
-            self.observation_rms.update(self._raw_observation[flags])
+            self.observation_rms.update(self._running.raw_observation[flags])
 
     def step_simulators(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Step every simulator; return the (transformed) rewards, done, terminated, truncated."""
         results = [sim.step(a) for sim, a in zip(self.simulators, actions, strict=True)]
-        self._raw_observation = np.stack([r[0] for r in results])
+        self._running.raw_observation = np.stack([r[0] for r in results])
         raw_reward = np.array([r[1] for r in results])
         terminated = np.array([r[2] for r in results])
         truncated = np.array([r[3] for r in results])
         done = terminated | truncated
-        self._episode_return += raw_reward
-        self._episode_length += 1
+        self._running.episode_return += raw_reward
+        self._running.episode_length += 1
         if self.normalize_observations and self.update_statistics:
-            self.observation_rms.update(self._raw_observation)
+            self.observation_rms.update(self._running.raw_observation)
         return self._reward(raw_reward, done).astype(np.float32), done, terminated, truncated
 
     def actions_to_numpy(self, action: torch.Tensor) -> np.ndarray:
@@ -228,12 +247,12 @@ class SimulatorVectorEnv(EnvBase):
             "simulators": [sim.get_state() for sim in self.simulators],
             "observation_rms": self.observation_rms.state_dict(),
             "return_rms": self.return_rms.state_dict(),
-            "discounted_return": self._discounted_return.copy(),
-            "episode_return": self._episode_return.copy(),
-            "episode_length": self._episode_length.copy(),
+            "discounted_return": self._running.discounted_return.copy(),
+            "episode_return": self._running.episode_return.copy(),
+            "episode_length": self._running.episode_length.copy(),
             "raw_observation": None
-            if self._raw_observation is None
-            else self._raw_observation.copy(),
+            if self._running.raw_observation is None
+            else self._running.raw_observation.copy(),
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -242,11 +261,11 @@ class SimulatorVectorEnv(EnvBase):
             sim.set_state(sim_state)
         self.observation_rms.load_state_dict(state["observation_rms"])
         self.return_rms.load_state_dict(state["return_rms"])
-        self._discounted_return = state["discounted_return"].copy()
-        self._episode_return = state["episode_return"].copy()
-        self._episode_length = state["episode_length"].copy()
-        self._raw_observation = state["raw_observation"]
-        self._resume_pending = self._raw_observation is not None
+        self._running.discounted_return = state["discounted_return"].copy()
+        self._running.episode_return = state["episode_return"].copy()
+        self._running.episode_length = state["episode_length"].copy()
+        self._running.raw_observation = state["raw_observation"]
+        self._running.resume_pending = self._running.raw_observation is not None
 
     def freeze_statistics_from(self, other: SimulatorVectorEnv) -> None:
         """Use ``other``'s normalisation statistics, frozen (for evaluation)."""

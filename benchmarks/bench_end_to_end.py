@@ -1,6 +1,7 @@
 """End-to-end frames per second: the recipe's SD-PPO pipeline vs the single-file PyTorch PPO.
 
     python benchmarks/bench_end_to_end.py                 # 3 settings x 2 implementations x 3
+    python benchmarks/bench_end_to_end.py --eager         # and the recipe with compile=false
     python benchmarks/bench_end_to_end.py --smoke         # a few seconds, for CI
 
 For each setting (1 env, minibatch 64; 1 env, minibatch 512, the paper's PPO; 8 envs x 256 steps,
@@ -8,8 +9,9 @@ minibatch 512) it trains SD-PPO (delta 1.0) on HalfCheetah-v5 for ``--frames`` f
 
 * ``recipe``: the recipe's own ``train`` function (``recipes/train.py``, its configuration composed
   by Hydra from ``conf/`` with ``algo=sd_ppo env=halfcheetah``; metrics file, logger and
-  checkpoints included, evaluation off), with its collector wrapped in a timer so that collection
-  and update are measured apart;
+  checkpoints included, evaluation off, ``compile=true`` as by default; ``recipe-eager`` with
+  ``compile=false``), with its collector wrapped in a timer so that collection and update are
+  measured apart;
 * ``single-file``: ``benchmarks/single_file_ppo.py`` with the same hyperparameters, networks,
   environments, frames and gradient steps, and ``--no-clip-action``: the recipe leaves the action
   bounds to the simulator, and HalfCheetah's control cost is computed on the action it is given,
@@ -19,7 +21,8 @@ Each run is a fresh Python process with one torch thread; the implementations al
 from one repeat to the next, and the table gives medians over ``--repeats``. Collection is the
 rollout (policy sampling, simulator steps, normalisation, storage); update is everything else in
 an iteration (GAE, buffer, epochs, bookkeeping). Wall time starts at the first reset, after the
-environments and networks are built.
+environments and networks are built, and includes compiling the loss; ``warm fps`` leaves out the
+first two iterations (the compilation and one recompilation).
 """
 
 from __future__ import annotations
@@ -63,6 +66,7 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("1 env, mb 512", 1, 2048, 512),
     Setting("8 envs x 256, mb 512", 8, 256, 512),
 )
+RECIPES = ("recipe", "recipe-eager")
 SMOKE_SETTINGS: tuple[Setting, ...] = (Setting("smoke: 2 envs x 64, mb 64", 2, 64, 64),)
 
 
@@ -79,7 +83,13 @@ def load_recipe() -> ModuleType:
 
 
 def recipe_config(
-    setting: Setting, frames: int, *, epochs: int | None = None, seed: int = 0, algo: str = "sd_ppo"
+    setting: Setting,
+    frames: int,
+    *,
+    epochs: int | None = None,
+    seed: int = 0,
+    algo: str = "sd_ppo",
+    compile_loss: bool = True,
 ) -> Any:
     """The recipe's configuration for ``setting``, composed from ``conf/`` by Hydra."""
     from hydra import compose, initialize_config_dir
@@ -99,6 +109,7 @@ def recipe_config(
         "progress=false",
         "resume=false",
         "eval.interval_frames=0",
+        f"compile={compile_loss}",
     ]
     if epochs is not None:
         overrides.append(f"algo.epochs={epochs}")
@@ -145,14 +156,23 @@ def time_recipe(cfg: Any) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as run_dir:
         result = recipe.train(cfg, Path(run_dir))
         metrics = recipe.final_summary(Path(run_dir))
-        gradient_steps = sum(int(row["optimizer_steps"]) for row in read_metrics(run_dir))
+        rows = read_metrics(run_dir)
+    gradient_steps = sum(int(row["optimizer_steps"]) for row in rows)
     wall = result["wall_time"]
+    # after the second iteration: without one-off costs (torch.compile compiles the loss in
+    # the first and recompiles it once in the second; first allocations)
+    warm_fps = (
+        (rows[-1]["frames"] - rows[1]["frames"]) / (rows[-1]["wall_time"] - rows[1]["wall_time"])
+        if len(rows) > 2
+        else None
+    )
     collect = timed[0].seconds
     return {
-        "implementation": "recipe",
+        "implementation": "recipe" if cfg.compile else "recipe-eager",
         "frames": result["frames"],
         "wall_seconds": wall,
         "fps": result["frames"] / wall,
+        "warm_fps": warm_fps,
         "collect_seconds": collect,
         "update_seconds": wall - collect,
         "gradient_steps": gradient_steps,
@@ -260,6 +280,7 @@ def report(
                 key: median([r[key] for r in runs])
                 for key in ("fps", "collect_seconds", "update_seconds", "wall_seconds")
             }
+            warm = [r["warm_fps"] for r in runs if r.get("warm_fps") is not None]
             medians[(setting.name, implementation)] = m
             spread = (max(fps) - min(fps)) / m["fps"] if len(fps) > 1 else 0.0
             steps = runs[0].get("gradient_steps")
@@ -269,6 +290,7 @@ def report(
                     setting.name,
                     implementation,
                     f"{m['fps']:.0f}",
+                    f"{median(warm):.0f}" if warm else "-",
                     f"{100 * spread:.0f}%",
                     f"{m['collect_seconds']:.2f}",
                     f"{m['update_seconds']:.2f}",
@@ -283,6 +305,7 @@ def report(
             "setting",
             "implementation",
             "fps",
+            "warm fps",
             "fps spread",
             "collect s",
             "update s",
@@ -341,13 +364,24 @@ def main(argv: list[str] | None = None) -> None:
         help="comma-separated indices into the settings (0, 1, 2); default all",
     )
     parser.add_argument("--smoke", action="store_true", help="a tiny run that checks it works")
-    parser.add_argument("--worker", choices=["recipe"], help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--eager",
+        action="store_true",
+        help="also time the recipe with compile=false (no torch.compile of the loss)",
+    )
+    parser.add_argument("--worker", choices=RECIPES, help=argparse.SUPPRESS)
     parser.add_argument("--worker-setting", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
         setting = Setting(**json.loads(args.worker_setting))
-        cfg = recipe_config(setting, args.frames, epochs=args.epochs, seed=args.seed)
+        cfg = recipe_config(
+            setting,
+            args.frames,
+            epochs=args.epochs,
+            seed=args.seed,
+            compile_loss=args.worker == "recipe",
+        )
         print(json.dumps(time_recipe(cfg)))
         return
 
@@ -356,7 +390,7 @@ def main(argv: list[str] | None = None) -> None:
         settings, args.frames, args.repeats, args.epochs = SMOKE_SETTINGS, 256, 1, 2
     elif args.settings is not None:
         settings = tuple(SETTINGS[int(i)] for i in args.settings.split(","))
-    implementations = ["recipe", "single-file"]
+    implementations = ["recipe", *(["recipe-eager"] if args.eager else []), "single-file"]
     print_machine()
     print(
         f"SD-PPO (delta 1.0) on HalfCheetah-v5, {args.frames} frames per run, "

@@ -352,6 +352,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     episode_returns: deque[float] = deque(maxlen=10)
     collect_seconds = gae_seconds = update_seconds = 0.0
     gradient_steps, kept_fractions = 0, []
+    second_iteration_end = 0.0
 
     started = time.perf_counter()
     obs, _ = envs.reset(seed=args.seed)
@@ -373,6 +374,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         update_seconds += t3 - t1
         gradient_steps += steps
         kept_fractions.append(kept_fraction)
+        if iteration == 1:
+            second_iteration_end = time.perf_counter()
     wall = time.perf_counter() - started
     envs.close()
     frames = iterations * frames_per_batch
@@ -381,6 +384,10 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "frames": frames,
         "wall_seconds": wall,
         "fps": frames / wall,
+        # after the second iteration, as bench_end_to_end.py measures the recipe
+        "warm_fps": (frames - 2 * frames_per_batch) / (started + wall - second_iteration_end)
+        if iterations > 2
+        else None,
         "collect_seconds": collect_seconds,
         "update_seconds": update_seconds,
         "gae_seconds": gae_seconds,

@@ -96,14 +96,17 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     actor, critic = make_agent(env)
     actor, critic = actor.to(device), critic.to(device)
     loss = make_loss(algo, actor, critic)
+    # the forward pass of the minibatch losses; compiled, it fuses TorchRL's many small ops
+    minibatch_loss = torch.compile(loss) if cfg.compile else loss
     advantage_module = GAE(
         gamma=algo.gamma, lmbda=algo.lmbda, value_network=critic, average_gae=False
     )
     is_trpo = algo.family == "trpo"
+    parameters = list(loss.parameters())  # listed once: the module walk costs a step's 2%
     if is_trpo:
         optimizer = torch.optim.Adam(critic.parameters(), lr=algo.critic_lr, fused=True)
     else:
-        optimizer = torch.optim.Adam(loss.parameters(), lr=algo.lr, eps=algo.adam_eps, fused=True)
+        optimizer = torch.optim.Adam(parameters, lr=algo.lr, eps=algo.adam_eps, fused=True)
     stopper = (
         EarlyStopOnRatioDeviation(algo.early_stop_delta, loss_module=loss)
         if algo.early_stop_delta is not None
@@ -162,7 +165,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                 kept_fraction=info["kept_fraction"].item(),
             )
             for _ in range(algo.critic_steps):
-                out = loss(buffer.sample())
+                out = minibatch_loss(buffer.sample())
                 optimizer.zero_grad()
                 out["loss_critic"].backward()
                 optimizer.step()
@@ -173,13 +176,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
             for _epoch in range(algo.epochs):
                 for _ in range(algo.frames_per_batch // algo.minibatch_size):
                     minibatch = buffer.sample()
-                    out = loss(minibatch)
+                    out = minibatch_loss(minibatch)
                     total = (
                         out["loss_objective"] + out["loss_critic"] + out.get("loss_entropy", 0.0)
                     )
                     optimizer.zero_grad()
                     total.backward()
-                    torch.nn.utils.clip_grad_norm_(loss.parameters(), algo.max_grad_norm)
+                    torch.nn.utils.clip_grad_norm_(parameters, algo.max_grad_norm)
                     optimizer.step()
                     outputs.append(out.detach())
                     if stopper is not None and stopper.after_step(minibatch):

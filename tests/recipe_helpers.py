@@ -74,6 +74,10 @@ def recipe_env() -> dict[str, str]:
 
 
 def command(*overrides: str) -> list[str]:
+    """The recipe's command line; ``compile=false`` unless given, since compiling the loss costs
+    seconds that these short runs never win back (tests/test_recipes.py covers compile=true)."""
+    if not any(o.startswith("compile=") for o in overrides):
+        overrides = ("compile=false", *overrides)
     return [sys.executable, str(TRAIN), *overrides]
 
 

@@ -80,3 +80,8 @@ def test_bench_loss_quick(tmp_path: Path) -> None:
         "paired ratio",
         "SDTRPOLoss.update_actor",
     )
+
+
+def test_bench_memory_smoke(tmp_path: Path) -> None:
+    result = run("bench_memory.py", "--smoke", cwd=tmp_path)
+    check(result, "machine:", "peak RSS MiB", "smoke: SD-PPO Hopper-v5")

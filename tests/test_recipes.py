@@ -167,6 +167,7 @@ BAD_CONFIGS = [
     (("algo.dropout.delta=-1",), r"algo\.dropout\.delta\b.*-1\b"),
     (("algo.minibatch_size=500",), r"algo\.minibatch_size\b.*\b500\b.*\b2048\b"),
     (("total_frames=1000",), r"total_frames\b.*\b1000\b"),
+    (("compile=maybe",), r"compile\b.*'maybe'"),
     (("env.name=NoSuchEnv-v5",), r"env\.name\b.*NoSuchEnv-v5"),
     (("env=atari", "env.game=NoSuchGame"), r"env\.(name|game)\b.*NoSuchGame"),
     (("device=tpu",), r"device\b.*\btpu\b"),
@@ -242,6 +243,32 @@ def test_same_seed_gives_the_same_run(tmp_path: Path) -> None:
     assert states[0].keys() == states[1].keys()
     for key in states[0]:
         assert torch.equal(states[0][key], states[1][key]), key
+
+
+@pytest.mark.parametrize("algo", ["sd_ppo", "sd_espo_mb", "sd_trpo"])
+def test_compiled_loss_trains_like_the_eager_one(tmp_path: Path, algo: str) -> None:
+    import torch
+
+    overrides = (f"algo={algo}", "env=hopper", "algo.epochs=2", *tiny())
+    cwds = {flag: tmp_path / flag for flag in ("true", "false")}
+    for cwd in cwds.values():
+        cwd.mkdir()
+    processes = [start_recipe(cwd, *overrides, f"compile={flag}") for flag, cwd in cwds.items()]
+    for result in map(finish, processes):
+        assert result.returncode == 0, describe(result)
+    run = Path("runs") / "Hopper-v5" / algo / "seed_0"
+    compiled, eager = (read_csv(cwds[flag] / run)[1][0] for flag in ("true", "false"))
+    # the first batch comes from the same initial policy; the losses on it agree to rounding
+    assert compiled["train_return"] == eager["train_return"]
+    for key in ("loss_objective", "loss_critic", "kept_fraction", "ratio_max"):
+        expected = pytest.approx(number(eager, key), rel=1e-3, abs=1e-5)
+        assert number(compiled, key) == expected, key
+    states = [
+        torch.load(cwds[flag] / run / "checkpoints" / "last.pt", weights_only=False)["loss"]
+        for flag in ("true", "false")
+    ]
+    for key in states[1]:
+        torch.testing.assert_close(states[0][key], states[1][key], rtol=1e-3, atol=1e-4)
 
 
 def test_a_non_finite_parameter_stops_the_run_with_its_name(tmp_path: Path) -> None:

@@ -19,6 +19,7 @@ ARGS = [
     "eval.episodes=1",
     "eval.max_steps=100",
     "progress=false",
+    "compile=false",
 ]
 RUN = Path("runs/Hopper-v5/sd_ppo/seed_0")
 

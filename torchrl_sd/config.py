@@ -9,6 +9,8 @@ pipeline. :func:`validate_config` runs before any environment is built and raise
 from __future__ import annotations
 
 import importlib.util
+import os
+import shutil
 from typing import Any
 
 import torch
@@ -73,6 +75,12 @@ def check_env_id(family: str, name: str) -> None:
         raise ConfigError(f"env.name {name!r} is not a registered Gymnasium environment.")
 
 
+def _cxx_compiler() -> str | None:
+    """The C++ compiler torch.compile's CPU backend would use, if there is one."""
+    candidates = (os.environ.get("CXX"), "g++", "clang++", "c++")
+    return next((path for c in candidates if c and (path := shutil.which(c))), None)
+
+
 def resolve_device(name: str) -> torch.device:
     """``"auto"`` is CUDA when available, else the CPU."""
     if name not in DEVICES:
@@ -130,6 +138,13 @@ def validate_config(cfg: Any) -> None:
     if dropout.on_empty not in ("keep_all", "skip"):
         raise ConfigError(
             f"algo.dropout.on_empty must be keep_all or skip, got {dropout.on_empty!r}."
+        )
+    if not isinstance(cfg.compile, bool):
+        raise ConfigError(f"compile must be true or false, got {cfg.compile!r}.")
+    if cfg.compile and resolve_device(cfg.device).type == "cpu" and not _cxx_compiler():
+        raise ConfigError(
+            "compile=true on the CPU needs a C++ compiler (g++, clang++ or $CXX) for "
+            "torch.compile; install one or set compile=false."
         )
     if cfg.collector not in COLLECTORS:
         raise ConfigError(f"collector must be one of {COLLECTORS}, got {cfg.collector!r}.")

@@ -1,6 +1,7 @@
 """Loss overhead of sample dropout: forward + backward of the SD losses vs TorchRL's own losses.
 
     python benchmarks/bench_loss.py            # many interleaved repeats, medians
+    python benchmarks/bench_loss.py --compiled # and both forwards under torch.compile
     python benchmarks/bench_loss.py --quick    # a few seconds, for CI
 
 The actor and critic are the recipe's (``torchrl_sd.agents.make_agent`` on HalfCheetah-v5: 2x64
@@ -16,7 +17,9 @@ ratios spread around 1 and the dropout masks drop some samples, as they do late 
    the SD losses with ``delta=None`` (the mixin's forward, no mask) vs the same parents. The two
    losses of a pair are timed alternately (order swapped each repeat), ``--inner`` steps per
    sample; the table gives the median time per step of each and the ratio of the medians
-   (target: at most 1.05), with the median of the paired ratios beside it.
+   (target: at most 1.05), with the median of the paired ratios beside it. With ``--compiled``
+   each pair is timed again with both forwards wrapped in ``torch.compile`` (as the recipe's
+   default ``compile=true`` runs them), after the warm-up has compiled them.
 2. One ``SDTRPOLoss.update_actor`` (the ``sd_trpo`` settings: rho 0.01, max KL 0.01, 10 CG
    iterations, damping 0.1, backtracking 0.5) on a batch of 2048 vs one PPO epoch (4 minibatches
    of 512: loss, backward, grad clip 0.5, Adam step) on the same batch, the parameters restored
@@ -26,6 +29,7 @@ ratios spread around 1 and the dropout masks drop some samples, as they do late 
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import sys
 import time
@@ -74,12 +78,13 @@ def make_batch(
     return data
 
 
-def forward_backward(loss: LossModule, data: TensorDict) -> Step:
-    """One zero_grad + forward + backward of ``loss`` on ``data``."""
+def forward_backward(loss: LossModule, data: TensorDict, *, compiled: bool = False) -> Step:
+    """One zero_grad + forward + backward of ``loss`` on ``data`` (its forward compiled)."""
+    forward = torch.compile(loss) if compiled else loss
 
     def step() -> None:
         loss.zero_grad(set_to_none=True)
-        out = loss(data)
+        out = forward(data)
         total = out["loss_objective"] + out["loss_critic"]
         if "loss_entropy" in out.keys():
             total = total + out["loss_entropy"]
@@ -170,6 +175,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--inner", type=int, default=10, help="steps per sample")
     parser.add_argument("--trpo-repeats", type=int, default=15)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--compiled",
+        action="store_true",
+        help="also time each pair with both forwards under torch.compile, as the recipe runs them",
+    )
     parser.add_argument("--quick", "--smoke", action="store_true", help="a few repeats, for CI")
     args = parser.parse_args(argv)
     if args.quick:
@@ -211,7 +221,8 @@ def main(argv: list[str] | None = None) -> None:
         "interleaved; medians)"
     )
     rows = []
-    for name, make_sd, make_base in pairs:
+    modes = (False, True) if args.compiled else (False,)
+    for (name, make_sd, make_base), compiled in itertools.product(pairs, modes):
         for size in (64, 512):
             sd_loss = make_sd(*make_networks(env))
             base_loss = make_base(*make_networks(env))
@@ -220,14 +231,15 @@ def main(argv: list[str] | None = None) -> None:
             )
             kept = float(sd_loss.dropout_mask(data).float().mean())
             timing = time_pair(
-                forward_backward(sd_loss, data),
-                forward_backward(base_loss, data),
+                forward_backward(sd_loss, data, compiled=compiled),
+                forward_backward(base_loss, data, compiled=compiled),
                 repeats=args.repeats,
                 inner=args.inner,
             )
             rows.append(
                 [
                     name,
+                    "compiled" if compiled else "eager",
                     str(size),
                     f"{kept:.2f}",
                     f"{1e3 * timing['first']:.3f}",
@@ -241,6 +253,7 @@ def main(argv: list[str] | None = None) -> None:
         rows,
         [
             "pair (SD / TorchRL)",
+            "forward",
             "minibatch",
             "kept",
             "SD ms",

@@ -16,6 +16,7 @@ import hashlib
 import math
 import os
 import re
+import resource
 import shutil
 import sys
 import time
@@ -236,7 +237,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         progress.set_postfix(fps=f"{frames / row['wall_time']:.0f}", ret=f"{recent_return:.1f}")
     progress.close()
     collector.shutdown()
-    return {"iterations": iteration, "frames": frames, "wall_time": time.perf_counter() - started}
+    return {
+        "iterations": iteration,
+        "frames": frames,
+        "wall_time": time.perf_counter() - started,
+        # the process's high-water mark (in a sweep worker: over the jobs it has run so far)
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
 
 
 def make_collector(

@@ -216,4 +216,5 @@ def check_completed_run(
     assert summary["seed"] == seed
     assert summary["frames"] == frames
     assert summary["iterations"] == iterations
+    assert 50 < summary["peak_rss_mib"] < 4096, summary  # MiB: torch alone is above 50
     return rows

@@ -152,18 +152,23 @@ def test_advantage_not_normalised_by_default():
 
 
 def _same_outputs(
-    sd_loss, torchrl_loss, batch, modules, keys=("loss_objective", "loss_critic", "loss_entropy")
+    sd_loss,
+    torchrl_loss,
+    batch,
+    modules,
+    keys=("loss_objective", "loss_critic", "loss_entropy"),
+    tolerance=1e-6,
 ):
     torch.manual_seed(0)
     out_sd = sd_loss(batch.clone())
     torch.manual_seed(0)
     out_ref = torchrl_loss(batch.clone())
     for key in keys:
-        torch.testing.assert_close(out_sd[key], out_ref[key], atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(out_sd[key], out_ref[key], atol=tolerance, rtol=tolerance)
     total_sd = sum(out_sd[k].sum() for k in keys)
     total_ref = sum(out_ref[k].sum() for k in keys)
     for g_sd, g_ref in zip(grads(total_sd, modules[0]), grads(total_ref, modules[1]), strict=True):
-        torch.testing.assert_close(g_sd, g_ref, atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(g_sd, g_ref, atol=tolerance, rtol=tolerance)
 
 
 @pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
@@ -185,6 +190,31 @@ def test_delta_none_equals_torchrl_clip_ppo(distribution, reduction, functional)
         ClipPPOLoss(ref_actor, ref_critic, **settings),
         batch,
         (torch.nn.ModuleList([actor, critic]), torch.nn.ModuleList([ref_actor, ref_critic])),
+    )
+
+
+@pytest.mark.parametrize(
+    "make_loss",
+    [
+        lambda a, c: SDClipPPOLoss(a, c, delta=0.3, normalize_advantage=True, functional=False),
+        lambda a, c: SDESPOLoss(a, c, delta=0.3, normalize_advantage=True, functional=False),
+    ],
+    ids=["SDClipPPOLoss", "SDESPOLoss"],
+)
+def test_compiled_forward_equals_eager(make_loss):
+    # the recipe's default compile=true runs torch.compile(loss); masks and all
+    actor, critic = make_actor(), make_critic()
+    ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)
+    batch = make_batch(actor)
+    eager = make_loss(ref_actor, ref_critic)
+    assert 0 < eager.dropout_mask(batch).float().mean() < 1, "the batch must drop some samples"
+    _same_outputs(
+        torch.compile(make_loss(actor, critic)),
+        eager,
+        batch,
+        (torch.nn.ModuleList([actor, critic]), torch.nn.ModuleList([ref_actor, ref_critic])),
+        keys=("loss_objective", "loss_critic", "kept_fraction", "ratio_max"),
+        tolerance=1e-5,
     )
 
 

@@ -417,3 +417,13 @@ def test_script_entry_point(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     with pytest.raises(SystemExit) as exit_info:
         runpy.run_path(str(REPO / "recipes" / "report.py"), run_name="__main__")
     assert exit_info.value.code == 2
+
+
+@pytest.mark.parametrize(
+    ("frames", "label"),
+    [(0, "0"), (500, "500"), (50_000, "50k"), (300_000, "300k"), (1_500_000, "1.5M"), (1e7, "10M")],
+)
+def test_frames_tick_labels(frames: float, label: str):
+    from torchrl_sd.report.plots import frames_label
+
+    assert frames_label(frames) == label

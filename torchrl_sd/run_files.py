@@ -66,6 +66,7 @@ SUMMARY_FIELDS: tuple[str, ...] = (
     "wall_time",
     "final_return",
     "final_eval_return",
+    "peak_rss_mib",
     "error",
 )
 

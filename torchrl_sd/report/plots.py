@@ -118,6 +118,21 @@ def _draw(
     return True
 
 
+def frames_label(frames: float) -> str:
+    """A frame count as a tick label: ``300k``, ``1.5M``."""
+    for size, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(frames) >= size:
+            return f"{frames / size:g}{suffix}"
+    return f"{frames:g}"
+
+
+def _frames_axis(ax: Any) -> None:
+    from matplotlib.ticker import FuncFormatter
+
+    ax.set_xlabel("frames")
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: frames_label(value)))
+
+
 def _env_labels(cells: Cells, env: str) -> list[str]:
     return [label for label in cells.labels if (c := cells.get(env, label)) and c.counted]
 
@@ -137,7 +152,7 @@ def plot_returns(cells: Cells, env: str, path: Path) -> bool:
         for label in labels:
             curves = seed_curves(cells.get(env, label).counted, column, grid)
             _draw(ax, grid, curves, colors[label], label)
-        ax.set_xlabel("frames")
+        _frames_axis(ax)
         ax.set_ylabel(column.replace("_", " "))
         ax.set_title(f"{env}: {column.replace('_', ' ')} (mean ± std over seeds)", fontsize=9)
         ax.grid(alpha=0.3)
@@ -181,7 +196,7 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
             ax.set_yscale("log")
             title += " (log scale, no band)"
         ax.set_title(title, fontsize=9)
-        ax.set_xlabel("frames")
+        _frames_axis(ax)
         ax.grid(alpha=0.3)
     # one legend for all panels: in the first empty slot, else in the first panel
     handles, names = axes[0].get_legend_handles_labels()

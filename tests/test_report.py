@@ -427,3 +427,28 @@ def test_frames_tick_labels(frames: float, label: str):
     from torchrl_sd.report.plots import frames_label
 
     assert frames_label(frames) == label
+
+
+def test_diagnostics_by_hand(report: Path):
+    rows = read_csv(report / "diagnostics.csv")
+    row = next(r for r in rows if r["env"] == "HalfCheetah-v5" and r["algo"] == "sd_ppo")
+    assert int(row["n_seeds"]) == 3
+    # every run logs surrogate_variance 0.1 * (i + 1) for its 12 rows: mean 0.65, equal over seeds
+    assert float(row["surrogate_variance_mean"]) == pytest.approx(0.65)
+    assert float(row["surrogate_variance_std"]) == pytest.approx(0.0)
+    assert float(row["log_ratio_max_mean"]) == pytest.approx(np.log(1.2))
+    assert float(row["log_ratio_min_mean"]) == pytest.approx(np.log(0.8))
+    assert float(row["kept_fraction_mean"]) == pytest.approx(0.9)
+    assert row["early_stop_step_mean"] == ""  # never logged
+    text = (report / "diagnostics.md").read_text()
+    assert "## HalfCheetah-v5" in text and "| sd_ppo | 3 | 0.65 ± 0" in text
+
+
+def test_run_diagnostic_skips_non_finite(tmp_path: Path):
+    from torchrl_sd.report.tables import run_diagnostic
+
+    path = write_run(tmp_path / "r", "HalfCheetah-v5", "sd_ppo", 0, 100.0)
+    run = load_run(path)
+    run.metrics["ratio_max"] = np.array([np.e, np.inf, np.e**3, np.nan])
+    assert run_diagnostic(run, "log_ratio_max") == pytest.approx(2.0)
+    assert run_diagnostic(run, "early_stop_step") is None

@@ -483,6 +483,83 @@ def render_results(cells: Cells, runs: list[Run]) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ----------------------------------------------------------------------------- diagnostics
+
+#: The per-run summaries of the diagnostics (SPEC section 5) in ``diagnostics.csv``: the mean
+#: over the run's iterations of a ``metrics.csv`` column, or of its log for ``log_*``.
+DIAGNOSTIC_SUMMARIES: tuple[str, ...] = (
+    "surrogate_variance",
+    "ratio_mean_bias",
+    "ratio_deviation",
+    "log_ratio_max",
+    "log_ratio_min",
+    "kept_fraction",
+    "early_stop_step",
+)
+DIAGNOSTICS_DEFINITION = (
+    "**Diagnostics** of a run: the mean over its iterations of each `metrics.csv` column "
+    "(each iteration's value is already the mean over its optimizer steps); `log_ratio_max` and "
+    "`log_ratio_min` average the log of `ratio_max` and `ratio_min`; non-finite values (a ratio "
+    "range over no kept sample) are left out. Each cell: mean ± sample standard deviation over "
+    "the counted runs."
+)
+
+
+def run_diagnostic(run: Run, name: str) -> float | None:
+    """The mean over ``run``'s iterations of diagnostic ``name`` (``None`` if never logged)."""
+    if name.startswith("log_"):
+        column = run.column(name.removeprefix("log_"))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            values = np.log(column)
+    else:
+        values = run.column(name)
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else None
+
+
+def diagnostics_rows(cells: Cells) -> list[dict[str, Any]]:
+    """One row per environment and algorithm: each diagnostic's mean and std over the runs."""
+    rows = []
+    for env in cells.envs:
+        for label in cells.labels:
+            cell = cells.get(env, label)
+            if cell is None or not cell.counted:
+                continue
+            row: dict[str, Any] = {"env": env, "algo": label, "n_seeds": len(cell.counted)}
+            for name in DIAGNOSTIC_SUMMARIES:
+                values = [v for run in cell.counted if (v := run_diagnostic(run, name)) is not None]
+                row[f"{name}_mean"] = float(np.mean(values)) if values else None
+                row[f"{name}_std"] = float(np.std(values, ddof=1)) if len(values) > 1 else None
+            rows.append(row)
+    return rows
+
+
+def diagnostics_columns() -> tuple[str, ...]:
+    """The columns of ``diagnostics.csv``."""
+    stats_columns = [f"{n}_{s}" for n in DIAGNOSTIC_SUMMARIES for s in ("mean", "std")]
+    return ("env", "algo", "n_seeds", *stats_columns)
+
+
+def render_diagnostics(rows: list[dict[str, Any]]) -> str:
+    """``diagnostics.md``: per environment, one row per algorithm, the logged diagnostics."""
+    lines = ["# Diagnostics", "", DIAGNOSTICS_DEFINITION]
+    for env in dict.fromkeys(row["env"] for row in rows):
+        env_rows = [row for row in rows if row["env"] == env]
+        names = [
+            n for n in DIAGNOSTIC_SUMMARIES if any(r[f"{n}_mean"] is not None for r in env_rows)
+        ]
+        table = []
+        for row in env_rows:
+            texts = []
+            for name in names:
+                mean, std = row[f"{name}_mean"], row[f"{name}_std"]
+                text = "" if mean is None else f"{mean:.3g}"
+                texts.append(text if std is None or mean is None else f"{text} ± {std:.2g}")
+            table.append([row["algo"], str(row["n_seeds"]), *texts])
+        lines += ["", f"## {env}", "", markdown_table(["algo", "n", *names], table)]
+    return "\n".join(lines) + "\n"
+
+
 # ----------------------------------------------------------------------------- aggregates
 
 

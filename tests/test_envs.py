@@ -162,3 +162,24 @@ def test_frames_per_batch_must_divide_among_envs():
     actor, _ = make_agent(env)
     with pytest.raises(ValueError, match="frames_per_batch"):
         SimulatorCollector(env, actor, frames_per_batch=10, total_frames=10)
+
+
+def test_module_chain_equals_the_module_and_respects_hooks():
+    from torchrl_sd.collectors import module_chain
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(
+        torch.nn.Sequential(torch.nn.Linear(5, 8), torch.nn.Tanh()), torch.nn.Linear(8, 2)
+    )
+    x = torch.randn(3, 5)
+    chain = module_chain(net)
+    assert chain is not net
+    torch.testing.assert_close(chain(x), net(x), rtol=0, atol=0)
+    with torch.no_grad():
+        net[1].weight.mul_(2.0)  # in place, as an optimizer step: the chain sees it
+    torch.testing.assert_close(chain(x), net(x), rtol=0, atol=0)
+    calls = []
+    net[0][1].register_forward_hook(lambda *args: calls.append(1))
+    assert module_chain(net) is net
+    module_chain(net)(x)
+    assert calls == [1]

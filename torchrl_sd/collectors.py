@@ -43,12 +43,12 @@ class PolicySampler(Protocol):
 def module_chain(module: torch.nn.Module) -> Callable[[torch.Tensor], Any]:
     """``module`` as a plain function: the ``forward`` of each leaf of nested ``nn.Sequential``.
 
-    Call it again after replacing a parameter object (``module.weight = nn.Parameter(...)``):
-    the parameters of ``nn.Linear`` leaves are bound when it is built.
-
     Calling ``forward`` skips ``nn.Module.__call__``, whose hook checks cost more than the maths
     of a small layer on one observation; a module with hooks (or with global hooks registered)
-    is called normally so the hooks still run.
+    is returned as it is, so the hooks still run. The parameters of ``nn.Linear`` leaves are
+    bound when the chain is built: build it again after replacing a parameter object
+    (``module.weight = nn.Parameter(...)``); in-place updates (optimizers, ``load_state_dict``)
+    need nothing.
     """
     leaves: list[Callable[[Any], Any]] = []
 

@@ -2,6 +2,7 @@
 
     python benchmarks/bench_memory.py                       # 1M-frame SD-PPO HalfCheetah, SD-PPO Pong
     python benchmarks/bench_memory.py --mujoco-frames 100000 --atari-frames 16384
+    python benchmarks/bench_memory.py --override compile=false   # the same without compiling
     python benchmarks/bench_memory.py --smoke               # a few seconds, for CI
 
 Each run is the recipe's own command (``python recipes/train.py ...``, evaluation and checkpoints
@@ -94,10 +95,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--mujoco-frames", type=int, default=1_000_000)
     parser.add_argument("--atari-frames", type=int, default=65_536)
     parser.add_argument("--interval", type=float, default=0.5, help="seconds between samples")
+    parser.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a recipe override added to every run, e.g. compile=false; repeatable",
+    )
     parser.add_argument("--smoke", action="store_true", help="a tiny run that checks it works")
     args = parser.parse_args(argv)
 
-    common = ("algo=sd_ppo", "threads=1", "device=cpu")
+    common = ("algo=sd_ppo", "threads=1", "device=cpu", *args.override)
     runs = [
         MemoryRun(
             f"SD-PPO HalfCheetah-v5, {args.mujoco_frames} frames",

@@ -77,7 +77,7 @@ def command(*overrides: str) -> list[str]:
     """The recipe's command line; ``compile=false`` unless given, since compiling the loss costs
     seconds that these short runs never win back (tests/test_recipes.py covers compile=true)."""
     if not any(o.startswith("compile=") for o in overrides):
-        overrides = ("compile=false", *overrides)
+        overrides = (*overrides, "compile=false")  # after flags such as -m, as Hydra wants
     return [sys.executable, str(TRAIN), *overrides]
 
 

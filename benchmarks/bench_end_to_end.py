@@ -228,16 +228,6 @@ def median(values: list[float]) -> float:
     return statistics.median(values)
 
 
-def print_table(rows: list[list[str]], header: list[str]) -> None:
-    """A plain-text table, columns padded to their widest cell."""
-    widths = [max(len(str(cell)) for cell in column) for column in zip(header, *rows, strict=True)]
-    line = "  ".join(f"{{:<{width}}}" for width in widths)
-    print(line.format(*header))
-    print("  ".join("-" * width for width in widths))
-    for row in rows:
-        print(line.format(*row))
-
-
 def run_benchmark(
     settings: tuple[Setting, ...],
     implementations: list[str],
@@ -270,6 +260,10 @@ def report(
     results: dict[tuple[str, str], list[dict[str, Any]]],
 ) -> None:
     """The per-implementation table and the ratio table."""
+    # imported here, not at the top: the recipe's worker processes run this file too
+    sys.path.insert(0, str(HERE))
+    from single_file_ppo import print_table
+
     rows = []
     medians: dict[tuple[str, str], dict[str, float]] = {}
     for setting in settings:

@@ -47,7 +47,7 @@ from torchrl_sd.agents import make_agent
 from torchrl_sd.envs import make_env
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from single_file_ppo import machine_info  # noqa: E402
+from single_file_ppo import machine_info, print_table  # noqa: E402
 
 COMMON: dict[str, Any] = dict(
     normalize_advantage=True, critic_coeff=0.5, entropy_coeff=0.0, loss_critic_type="l2"
@@ -156,16 +156,6 @@ def trpo_update(loss: SDTRPOLoss, batch: TensorDict, trials: list[int]) -> Step:
         trials.append(int(info["line_search_steps"]))
 
     return step
-
-
-def print_table(rows: list[list[str]], header: list[str]) -> None:
-    """A plain-text table, columns padded to their widest cell."""
-    widths = [max(len(str(cell)) for cell in column) for column in zip(header, *rows, strict=True)]
-    line = "  ".join(f"{{:<{width}}}" for width in widths)
-    print(line.format(*header))
-    print("  ".join("-" * width for width in widths))
-    for row in rows:
-        print(line.format(*row))
 
 
 def main(argv: list[str] | None = None) -> None:

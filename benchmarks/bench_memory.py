@@ -132,28 +132,26 @@ def main(argv: list[str] | None = None) -> None:
             )
         ]
     sys.path.insert(0, str(HERE))
-    from single_file_ppo import machine_info
+    from single_file_ppo import machine_info, print_table
 
     info = machine_info()
     print(f"machine: {info['cpu']}, {info['usable_cpus']} usable CPUs, torch {info['torch']}")
-    header = ("run", "peak RSS MiB", "RSS at 10% MiB", "RSS at 90% MiB", "wall s", "under 2 GB")
+    header = ["run", "peak RSS MiB", "RSS at 10% MiB", "RSS at 90% MiB", "wall s", "under 2 GB"]
     rows = []
     for run in runs:
         result = measure(run, args.interval)
         rows.append(
-            (
+            [
                 run.name,
                 f"{result['peak_mib']:.0f}",
                 f"{result['rss_first_tenth_mib']:.0f}",
                 f"{result['rss_last_tenth_mib']:.0f}",
                 f"{result['wall_seconds']:.0f}",
                 "yes" if result["peak_mib"] < TARGET_MIB else "no",
-            )
+            ]
         )
         print(f"  {run.name}: peak {result['peak_mib']:.0f} MiB", file=sys.stderr, flush=True)
-    widths = [max(len(row[i]) for row in (header, *rows)) for i in range(len(header))]
-    for row in (header, tuple("-" * w for w in widths), *rows):
-        print("  ".join(cell.ljust(width) for cell, width in zip(row, widths, strict=True)))
+    print_table(rows, header)
 
 
 if __name__ == "__main__":

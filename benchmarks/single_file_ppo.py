@@ -50,6 +50,16 @@ from torch import nn
 from torch.distributions import Normal
 
 
+def print_table(rows: list[list[str]], header: list[str]) -> None:
+    """A plain-text table, columns padded to their widest cell."""
+    widths = [max(len(str(cell)) for cell in column) for column in zip(header, *rows, strict=True)]
+    line = "  ".join(f"{{:<{width}}}" for width in widths)
+    print(line.format(*header))
+    print("  ".join("-" * width for width in widths))
+    for row in rows:
+        print(line.format(*row))
+
+
 def machine_info() -> dict[str, Any]:
     """CPU model, cores usable by this process, library versions."""
     model = platform.processor() or "unknown"

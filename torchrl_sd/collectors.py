@@ -80,7 +80,14 @@ def module_chain(module: torch.nn.Module) -> Callable[[torch.Tensor], Any]:
     return chain
 
 
-class _TensorDictSampler:
+class _PerStepLogProb:
+    """A sampler whose ``step`` saves the log-probability itself."""
+
+    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        return saved[0]
+
+
+class _TensorDictSampler(_PerStepLogProb):
     """Any actor, called through TensorDicts under ``RANDOM`` exploration."""
 
     def __init__(self, actor: ProbabilisticTensorDictSequential) -> None:
@@ -91,11 +98,8 @@ class _TensorDictSampler:
             td = self.actor(TensorDict({"observation": observation}, observation.shape[:1]))
         return td["action"], (td["action_log_prob"],)
 
-    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
-        return saved[0]
 
-
-class _DistributionSampler:
+class _DistributionSampler(_PerStepLogProb):
     """The actor's network called directly, then its distribution class."""
 
     def __init__(self, actor: ProbabilisticTensorDictSequential) -> None:
@@ -115,9 +119,6 @@ class _DistributionSampler:
         dist = self.distribution_class(**self.parameters_of(observation), **self.kwargs)
         action = dist.rsample() if dist.has_rsample else dist.sample()
         return action, (dist.log_prob(action),)
-
-    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
-        return saved[0]
 
 
 class _GaussianSampler(_DistributionSampler):

@@ -30,7 +30,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives.value import GAE
 from torchrl.record.loggers import get_logger
@@ -39,7 +39,13 @@ from tqdm import tqdm
 from torchrl_sd import EarlyStopOnRatioDeviation
 from torchrl_sd.agents import make_agent
 from torchrl_sd.collectors import SimulatorCollector
-from torchrl_sd.config import ConfigError, make_loss, resolve_device, validate_config
+from torchrl_sd.config import (
+    ConfigError,
+    make_loss,
+    minibatch_keys,
+    resolve_device,
+    validate_config,
+)
 from torchrl_sd.envs import make_env
 from torchrl_sd.run_files import (
     CHECKPOINT_FILE,
@@ -113,11 +119,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         if algo.early_stop_delta is not None
         else None
     )
-    buffer = TensorDictReplayBuffer(
+    # a plain ReplayBuffer: TensorDictReplayBuffer's priority bookkeeping ("index") is not needed
+    buffer = ReplayBuffer(
         storage=LazyTensorStorage(algo.frames_per_batch, device=device),
         sampler=SamplerWithoutReplacement(),
         batch_size=algo.minibatch_size,
     )
+    stored_keys = minibatch_keys(loss)  # what the minibatch steps read: cheaper samples
     logger = make_logger(cfg, run_dir)
 
     iteration, frames, wall_time = 0, 0, 0.0
@@ -152,7 +160,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
             advantage_module(batch)
         flat = batch.reshape(-1)
         buffer.empty()
-        buffer.extend(flat)
+        buffer.extend(flat.select(*stored_keys, strict=False))
 
         # -- lines 8-12: K epochs of L-sample minibatches; the loss computes the dropout mask
         outputs: list[TensorDict] = []

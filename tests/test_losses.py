@@ -9,7 +9,8 @@ import torch
 from conftest import make_actor, make_batch, make_critic
 from torchrl.objectives import ClipPPOLoss, PPOLoss
 
-from torchrl_sd import SDClipPPOLoss, SDESPOLoss
+from torchrl_sd import SDClipPPOLoss, SDESPOLoss, SDTRPOLoss
+from torchrl_sd.config import minibatch_keys
 
 EPS = 0.2
 
@@ -440,3 +441,39 @@ def test_cuda_matches_cpu():
     gpu = cuda_loss(batch.cuda())
     for key in ("loss_objective", "loss_critic", "kept_fraction"):
         torch.testing.assert_close(gpu[key].cpu(), cpu[key], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "make_loss",
+    [
+        lambda a, c: SDClipPPOLoss(a, c, delta=0.3, normalize_advantage=True),
+        lambda a, c: SDESPOLoss(a, c, delta=0.3, normalize_advantage=True),
+        lambda a, c: SDTRPOLoss(a, c, rho=0.01),
+    ],
+    ids=["SDClipPPOLoss", "SDESPOLoss", "SDTRPOLoss"],
+)
+@pytest.mark.parametrize("with_mask", [False, True], ids=["mask_computed", "mask_given"])
+def test_the_minibatch_keys_are_all_a_minibatch_step_reads(make_loss, with_mask):
+    # the recipe's replay buffer stores only minibatch_keys(loss) of each collected batch
+    loss = make_loss(make_actor(), make_critic())
+    batch = make_batch(loss.actor_network)
+    # what a collector adds and no minibatch step may need once advantages are computed
+    batch["next", "observation"] = torch.full_like(batch["observation"], float("nan"))
+    batch["next", "reward"] = torch.full_like(batch["value_target"], float("nan"))
+    batch["next", "done"] = torch.ones_like(batch["value_target"], dtype=torch.bool)
+    batch["episode_return"] = torch.full_like(batch["value_target"], float("nan"))
+    if with_mask:
+        batch["sample_dropout_mask"] = torch.arange(batch.shape[0]) % 3 != 0
+    stored = batch.select(*minibatch_keys(loss), strict=False)
+    assert ("next", "observation") not in stored.keys(True)
+    assert "episode_return" not in stored.keys()
+    assert ("sample_dropout_mask" in stored.keys()) == with_mask
+    full_out, stored_out = loss(batch.clone()), loss(stored.clone())
+    assert set(full_out.keys()) == set(stored_out.keys())
+    for key, value in full_out.items():
+        assert torch.equal(value, stored_out[key]), key
+    if isinstance(loss, SDESPOLoss):  # the early-stop hook's measurement reads the same entries
+        assert torch.equal(
+            loss.ratio_statistics(batch)["ratio_deviation"],
+            loss.ratio_statistics(stored)["ratio_deviation"],
+        )

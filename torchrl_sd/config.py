@@ -14,6 +14,7 @@ import shutil
 from typing import Any
 
 import torch
+from tensordict import NestedKey
 from tensordict.nn import TensorDictModule
 from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import LossModule
@@ -194,3 +195,24 @@ def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) ->
     if algo.family == "espo":
         return SDESPOLoss(actor, critic, **common)
     return SDClipPPOLoss(actor, critic, clip_epsilon=algo.clip_epsilon, **common)
+
+
+def minibatch_keys(loss: LossModule) -> list[NestedKey]:
+    """The entries a minibatch step of ``loss`` reads, once the batch has its advantages.
+
+    A collected batch carries more (next observations, rewards, episode statistics). Storing
+    only these in the replay buffer makes each ``sample()`` and each compiled loss call cheaper,
+    and changes nothing else: select them with ``batch.select(*keys, strict=False)``, as the
+    optional precomputed dropout mask may be absent.
+    """
+    keys = loss.tensor_keys
+    wanted = [
+        *loss.actor_network.in_keys,
+        *loss.critic_network.in_keys,
+        keys.action,
+        keys.sample_log_prob,
+        keys.advantage,
+        keys.value_target,
+        keys.sample_dropout_mask,
+    ]
+    return list(dict.fromkeys(wanted))

@@ -85,3 +85,8 @@ def test_bench_loss_quick(tmp_path: Path) -> None:
 def test_bench_memory_smoke(tmp_path: Path) -> None:
     result = run("bench_memory.py", "--smoke", cwd=tmp_path)
     check(result, "machine:", "peak RSS MiB", "smoke: SD-PPO Hopper-v5")
+
+
+def test_bench_update_step_smoke(tmp_path: Path) -> None:
+    result = run("bench_update_step.py", "--smoke", cwd=tmp_path)
+    check(result, "machine:", "phases (median us)", "sample", "adam", "step speed ratio")

@@ -12,7 +12,7 @@ by default and eager), ``backward``, ``clip`` (``clip_grad_norm_``), ``adam`` (`
 Both train on one batch of 2,048 frames collected by the recipe's collector, with GAE computed.
 
 The table gives the median microseconds of each phase over the timed steps (after a warm-up that
-compiles), and the ratio of the summed medians (above 1: the recipe's step is faster).
+compiles; the variants take turns of 50 steps), and the ratio of the summed medians (above 1: the recipe's step is faster).
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from single_file_ppo import Agent, ppo_loss, print_table  # noqa: E402
 
 RECIPE_PHASES = ("sample", "loss", "backward", "clip", "adam", "keep")
 SINGLE_FILE_PHASES = ("index", "loss", "backward", "clip", "adam")
+ROUND = 50  # steps of one variant before the next takes its turn
 Phases = dict[str, list[float]]
 
 
@@ -169,10 +170,15 @@ def main(argv: list[str] | None = None) -> None:
             "recipe-eager": (RECIPE_PHASES, recipe_step(cfg, batch, loss, compiled=False)),
             "single-file": (SINGLE_FILE_PHASES, single_file_step(cfg, batch)),
         }
-        for name, (phases, step) in variants.items():
+        seconds = {name: {phase: [] for phase in phases} for name, (phases, _) in variants.items()}
+        for phases, step in variants.values():
             timed_steps(phases, step, args.warmup)
-            seconds = timed_steps(phases, step, args.steps)
-            medians = {phase: statistics.median(seconds[phase]) * 1e6 for phase in phases}
+        for _ in range(max(1, args.steps // ROUND)):  # interleaved: drift and load hit all alike
+            for name, (phases, step) in variants.items():
+                for phase, values in timed_steps(phases, step, min(ROUND, args.steps)).items():
+                    seconds[name][phase].extend(values)
+        for name, (phases, _) in variants.items():
+            medians = {phase: statistics.median(seconds[name][phase]) * 1e6 for phase in phases}
             totals[name] = sum(medians.values())
             cells = " ".join(f"{phase} {value:.0f}" for phase, value in medians.items())
             rows.append([setting.name, name, f"{totals[name]:.0f}", cells])

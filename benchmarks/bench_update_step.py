@@ -66,6 +66,9 @@ def recipe_step(cfg: Any, batch: Any, loss: Any, *, compiled: bool) -> Callable[
     parameters = list(loss.parameters())
     optimizer = torch.optim.Adam(parameters, lr=algo.lr, eps=algo.adam_eps, fused=True)
     kept: list[Any] = []
+    # read once: an OmegaConf lookup costs 20 us, one through an interpolation 400 us
+    max_grad_norm = algo.max_grad_norm
+    steps_per_iteration = algo.frames_per_batch // algo.minibatch_size * algo.epochs
 
     def step() -> list[float]:
         t0 = time.perf_counter()
@@ -77,13 +80,13 @@ def recipe_step(cfg: Any, batch: Any, loss: Any, *, compiled: bool) -> Callable[
         optimizer.zero_grad()
         total.backward()
         t3 = time.perf_counter()
-        torch.nn.utils.clip_grad_norm_(parameters, algo.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
         t4 = time.perf_counter()
         optimizer.step()
         t5 = time.perf_counter()
         kept.append(out.detach())
         t6 = time.perf_counter()
-        if len(kept) == algo.frames_per_batch // algo.minibatch_size * algo.epochs:
+        if len(kept) == steps_per_iteration:
             kept.clear()  # an iteration's worth, as the recipe keeps
         return [t0, t1, t2, t3, t4, t5, t6]
 
@@ -100,6 +103,13 @@ def single_file_step(cfg: Any, batch: Any) -> Callable[[], list[float]]:
     returns = batch["value_target"].squeeze(-1)
     size = algo.minibatch_size
     orders: list[torch.Tensor] = []
+    settings = dict(
+        clip=algo.clip_epsilon,
+        critic_coef=algo.critic_coeff,
+        entropy_coef=algo.entropy_coeff,
+        delta=algo.dropout.delta,
+    )
+    max_grad_norm = algo.max_grad_norm
 
     def step() -> list[float]:
         t0 = time.perf_counter()
@@ -109,20 +119,12 @@ def single_file_step(cfg: Any, batch: Any) -> Callable[[], list[float]]:
         minibatch = (obs[index], actions[index], logprobs[index], advantages[index])
         minibatch_returns = returns[index]
         t1 = time.perf_counter()
-        loss, _ = ppo_loss(
-            agent,
-            *minibatch,
-            minibatch_returns,
-            clip=algo.clip_epsilon,
-            critic_coef=algo.critic_coeff,
-            entropy_coef=algo.entropy_coeff,
-            delta=algo.dropout.delta,
-        )
+        loss, _ = ppo_loss(agent, *minibatch, minibatch_returns, **settings)
         t2 = time.perf_counter()
         optimizer.zero_grad()
         loss.backward()
         t3 = time.perf_counter()
-        torch.nn.utils.clip_grad_norm_(agent.parameters(), algo.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(agent.parameters(), max_grad_norm)
         t4 = time.perf_counter()
         optimizer.step()
         t5 = time.perf_counter()

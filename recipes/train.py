@@ -126,6 +126,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         batch_size=algo.minibatch_size,
     )
     stored_keys = minibatch_keys(loss)  # what the minibatch steps read: cheaper samples
+    # read once, not per minibatch: an OmegaConf lookup costs about 20 us
+    max_grad_norm = algo.max_grad_norm
+    minibatches_per_epoch = algo.frames_per_batch // algo.minibatch_size
     logger = make_logger(cfg, run_dir)
 
     iteration, frames, wall_time = 0, 0, 0.0
@@ -183,7 +186,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
             if stopper is not None:
                 stopper.reset()
             for _epoch in range(algo.epochs):
-                for _ in range(algo.frames_per_batch // algo.minibatch_size):
+                for _ in range(minibatches_per_epoch):
                     minibatch = buffer.sample()
                     out = minibatch_loss(minibatch)
                     total = (
@@ -191,7 +194,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                     )
                     optimizer.zero_grad()
                     total.backward()
-                    torch.nn.utils.clip_grad_norm_(parameters, algo.max_grad_norm)
+                    torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
                     optimizer.step()
                     outputs.append(out.detach())
                     if stopper is not None and stopper.after_step(minibatch):

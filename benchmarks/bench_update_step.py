@@ -4,10 +4,11 @@
     python benchmarks/bench_update_step.py --smoke    # a few seconds, for CI
 
 The recipe side is the minibatch step of ``recipes/train.py`` (SD-PPO, delta 1.0, HalfCheetah-v5,
-the recipe's networks, loss, replay buffer and fused Adam), written out with a timer between its
-phases: ``sample`` (the replay buffer's ``sample()``), ``loss`` (the loss's forward, compiled as
-by default and eager), ``backward``, ``clip`` (``clip_grad_norm_``), ``adam`` (``step()``) and
-``keep`` (``out.detach()``, kept for the iteration's averages). The single-file side is
+the recipe's networks, loss, replay buffer and Adam): ``sample`` (the replay buffer's
+``sample()``) and ``step`` (:class:`torchrl_sd.optim.MinibatchStep`: loss forward, gradient,
+clipping and Adam, one compiled graph by default). With ``compile=false`` the same step runs
+eagerly, and its phases are timed one by one: ``loss`` (forward), ``backward``, ``clip``
+(``clip_grad_norm_``) and ``adam`` (fused ``step()``). The single-file side is
 ``benchmarks/single_file_ppo.py``'s step on the same batch: index, loss, backward, clip, Adam.
 Both train on one batch of 2,048 frames collected by the recipe's collector, with GAE computed.
 
@@ -18,6 +19,7 @@ compiles; the variants take turns of 50 steps), and the ratio of the summed medi
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import sys
 import time
@@ -32,12 +34,14 @@ from torchrl.objectives.value import GAE
 from torchrl_sd.agents import make_agent
 from torchrl_sd.config import make_loss, minibatch_keys
 from torchrl_sd.envs import make_env
+from torchrl_sd.optim import MinibatchStep
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_end_to_end import SETTINGS, load_recipe, print_machine, recipe_config  # noqa: E402
 from single_file_ppo import Agent, ppo_loss, print_table  # noqa: E402
 
-RECIPE_PHASES = ("sample", "loss", "backward", "clip", "adam", "keep")
+COMPILED_PHASES = ("sample", "step")
+EAGER_PHASES = ("sample", "loss", "backward", "clip", "adam")
 SINGLE_FILE_PHASES = ("index", "loss", "backward", "clip", "adam")
 ROUND = 50  # steps of one variant before the next takes its turn
 Phases = dict[str, list[float]]
@@ -53,29 +57,37 @@ def timed_steps(phases: tuple[str, ...], step: Callable[[], list[float]], steps:
     return seconds
 
 
-def recipe_step(cfg: Any, batch: Any, loss: Any, *, compiled: bool) -> Callable[[], list[float]]:
-    """The recipe's minibatch step on ``batch``, with a time stamp between phases."""
-    algo = cfg.algo
-    buffer = ReplayBuffer(
-        storage=LazyTensorStorage(algo.frames_per_batch),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=algo.minibatch_size,
-    )
-    buffer.extend(batch.select(*minibatch_keys(loss), strict=False))
-    forward = torch.compile(loss) if compiled else loss
-    parameters = list(loss.parameters())
-    optimizer = torch.optim.Adam(parameters, lr=algo.lr, eps=algo.adam_eps, fused=True)
-    kept: list[Any] = []
-    # read once: an OmegaConf lookup costs 20 us, one through an interpolation 400 us
-    max_grad_norm = algo.max_grad_norm
-    steps_per_iteration = algo.frames_per_batch // algo.minibatch_size * algo.epochs
+def recipe_step(cfg: Any, batch: Any, loss: Any) -> Callable[[], list[float]]:
+    """The recipe's compiled minibatch step on ``batch``: sample, then one fused step."""
+    buffer = recipe_buffer(cfg, batch, loss)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.algo.lr, eps=cfg.algo.adam_eps)
+    step = MinibatchStep(loss, optimizer, max_grad_norm=cfg.algo.max_grad_norm, compile=True)
 
-    def step() -> list[float]:
+    def timed() -> list[float]:
         t0 = time.perf_counter()
         minibatch = buffer.sample()
         t1 = time.perf_counter()
-        out = forward(minibatch)
-        total = out["loss_objective"] + out["loss_critic"] + out.get("loss_entropy", 0.0)
+        step(minibatch)
+        return [t0, t1, time.perf_counter()]
+
+    return timed
+
+
+def recipe_eager_step(cfg: Any, batch: Any, loss: Any) -> Callable[[], list[float]]:
+    """The recipe's step with ``compile=false``, its phases timed one by one."""
+    algo = cfg.algo
+    buffer = recipe_buffer(cfg, batch, loss)
+    parameters = list(loss.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=algo.lr, eps=algo.adam_eps, fused=True)
+    step = MinibatchStep(loss, optimizer, max_grad_norm=algo.max_grad_norm)
+    # read once: an OmegaConf lookup costs 20 us, one through an interpolation 400 us
+    max_grad_norm = algo.max_grad_norm
+
+    def timed() -> list[float]:
+        t0 = time.perf_counter()
+        minibatch = buffer.sample()
+        t1 = time.perf_counter()
+        total = step.total_loss(loss(minibatch))
         t2 = time.perf_counter()
         optimizer.zero_grad()
         total.backward()
@@ -83,14 +95,20 @@ def recipe_step(cfg: Any, batch: Any, loss: Any, *, compiled: bool) -> Callable[
         torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
         t4 = time.perf_counter()
         optimizer.step()
-        t5 = time.perf_counter()
-        kept.append(out.detach())
-        t6 = time.perf_counter()
-        if len(kept) == steps_per_iteration:
-            kept.clear()  # an iteration's worth, as the recipe keeps
-        return [t0, t1, t2, t3, t4, t5, t6]
+        return [t0, t1, t2, t3, t4, time.perf_counter()]
 
-    return step
+    return timed
+
+
+def recipe_buffer(cfg: Any, batch: Any, loss: Any) -> ReplayBuffer:
+    """The recipe's replay buffer, holding ``batch``'s minibatch entries."""
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(cfg.algo.frames_per_batch),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=cfg.algo.minibatch_size,
+    )
+    buffer.extend(batch.select(*minibatch_keys(loss), strict=False))
+    return buffer
 
 
 def single_file_step(cfg: Any, batch: Any) -> Callable[[], list[float]]:
@@ -168,8 +186,8 @@ def main(argv: list[str] | None = None) -> None:
         batch, loss = collected_batch(cfg, recipe_train)
         totals = {}
         variants = {
-            "recipe": (RECIPE_PHASES, recipe_step(cfg, batch, loss, compiled=True)),
-            "recipe-eager": (RECIPE_PHASES, recipe_step(cfg, batch, loss, compiled=False)),
+            "recipe": (COMPILED_PHASES, recipe_step(cfg, batch, copy.deepcopy(loss))),
+            "recipe-eager": (EAGER_PHASES, recipe_eager_step(cfg, batch, loss)),
             "single-file": (SINGLE_FILE_PHASES, single_file_step(cfg, batch)),
         }
         seconds = {name: {phase: [] for phase in phases} for name, (phases, _) in variants.items()}

@@ -47,6 +47,7 @@ from torchrl_sd.config import (
     validate_config,
 )
 from torchrl_sd.envs import make_env
+from torchrl_sd.optim import MinibatchStep
 from torchrl_sd.run_files import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
@@ -75,11 +76,11 @@ def evaluate(cfg: DictConfig, actor: Any, train_env: Any, iteration: int) -> flo
     return sum(returns) / len(returns)
 
 
-def check_finite(iteration: int, losses: TensorDict, module: torch.nn.Module) -> None:
+def check_finite(iteration: int, averages: dict[str, float], module: torch.nn.Module) -> None:
     """Raise :class:`NonFiniteError` naming the iteration and the first non-finite quantity."""
-    for key, value in losses.items():
-        if key.startswith("loss_") and not torch.isfinite(value).all():
-            raise NonFiniteError(f"iteration {iteration}: {key} is not finite ({value.item()})")
+    for key, value in averages.items():
+        if key.startswith("loss_") and not math.isfinite(value):
+            raise NonFiniteError(f"iteration {iteration}: {key} is not finite ({value})")
     for name, parameter in module.named_parameters():
         if not torch.isfinite(parameter).all():
             raise NonFiniteError(f"iteration {iteration}: parameter {name} is not finite")
@@ -103,17 +104,21 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     actor, critic = make_agent(env)
     actor, critic = actor.to(device), critic.to(device)
     loss = make_loss(algo, actor, critic)
-    # the forward pass of the minibatch losses; compiled, it fuses TorchRL's many small ops
-    minibatch_loss = torch.compile(loss) if cfg.compile else loss
     advantage_module = GAE(
         gamma=algo.gamma, lmbda=algo.lmbda, value_network=critic, average_gae=False
     )
     is_trpo = algo.family == "trpo"
-    parameters = list(loss.parameters())  # listed once: the module walk costs a step's 2%
-    if is_trpo:
+    # one step = loss forward, gradient, clipping, Adam; compile=true makes it one graph
+    if is_trpo:  # the actor takes natural-gradient steps (update_actor); Adam trains the critic
         optimizer = torch.optim.Adam(critic.parameters(), lr=algo.critic_lr, fused=True)
+        minibatch_step = MinibatchStep(
+            loss, optimizer, loss_keys=("loss_critic",), compile=cfg.compile
+        )
     else:
-        optimizer = torch.optim.Adam(parameters, lr=algo.lr, eps=algo.adam_eps, fused=True)
+        optimizer = torch.optim.Adam(loss.parameters(), lr=algo.lr, eps=algo.adam_eps, fused=True)
+        minibatch_step = MinibatchStep(
+            loss, optimizer, max_grad_norm=algo.max_grad_norm, compile=cfg.compile
+        )
     stopper = (
         EarlyStopOnRatioDeviation(algo.early_stop_delta, loss_module=loss)
         if algo.early_stop_delta is not None
@@ -127,7 +132,6 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     )
     stored_keys = minibatch_keys(loss)  # what the minibatch steps read: cheaper samples
     # read once, not per minibatch: an OmegaConf lookup costs about 20 us
-    max_grad_norm = algo.max_grad_norm
     minibatches_per_epoch = algo.frames_per_batch // algo.minibatch_size
     logger = make_logger(cfg, run_dir)
 
@@ -177,26 +181,14 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                 kept_fraction=info["kept_fraction"].item(),
             )
             for _ in range(algo.critic_steps):
-                out = minibatch_loss(buffer.sample())
-                optimizer.zero_grad()
-                out["loss_critic"].backward()
-                optimizer.step()
-                outputs.append(out.detach())
+                outputs.append(minibatch_step(buffer.sample()))
         else:
             if stopper is not None:
                 stopper.reset()
             for _epoch in range(algo.epochs):
                 for _ in range(minibatches_per_epoch):
                     minibatch = buffer.sample()
-                    out = minibatch_loss(minibatch)
-                    total = (
-                        out["loss_objective"] + out["loss_critic"] + out.get("loss_entropy", 0.0)
-                    )
-                    optimizer.zero_grad()
-                    total.backward()
-                    torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
-                    optimizer.step()
-                    outputs.append(out.detach())
+                    outputs.append(minibatch_step(minibatch))
                     if stopper is not None and stopper.after_step(minibatch):
                         break
                 if stopper is not None and stopper.stopped:
@@ -206,7 +198,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
 
         # -- log, check, checkpoint ---------------------------------------------------------
         averages = mean_of(outputs)
-        check_finite(iteration, TensorDict(averages), loss)
+        check_finite(iteration, averages, loss)
         done = batch["next", "done"]
         episode_returns = batch["next", "episode_return"][done]
         if episode_returns.numel():

@@ -1,0 +1,132 @@
+"""MinibatchStep, eager and compiled, against the textbook loop: backward, clip_grad_norm_, Adam."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from conftest import make_actor, make_batch, make_critic
+
+from torchrl_sd import SDClipPPOLoss, SDESPOLoss
+from torchrl_sd.optim import MinibatchStep, clip_by_total_norm
+
+LOSS_KEYS = ("loss_objective", "loss_critic", "loss_entropy")
+
+
+def make_sd_loss(loss_class=SDClipPPOLoss):
+    return loss_class(
+        make_actor(), make_critic(), delta=0.3, normalize_advantage=True, functional=False
+    )
+
+
+def textbook_step(loss, optimizer, minibatch, max_grad_norm):
+    out = loss(minibatch)
+    optimizer.zero_grad()
+    sum(out[key] for key in LOSS_KEYS if key in out.keys()).backward()
+    torch.nn.utils.clip_grad_norm_(list(loss.parameters()), max_grad_norm)
+    optimizer.step()
+    return out.detach()
+
+
+def minibatches(loss, count):
+    """Minibatches whose ratios spread around 1, so that the mask drops some samples."""
+    batches = [make_batch(loss.actor_network, seed=seed) for seed in range(count)]
+    assert 0 < loss.dropout_mask(batches[0]).float().mean() < 1
+    return batches
+
+
+def test_clip_by_total_norm_matches_the_equation():
+    grads = [torch.tensor([3.0, 0.0]), torch.tensor([[4.0]])]  # total norm 5
+    clipped = clip_by_total_norm(grads, 1.0)
+    torch.testing.assert_close(clipped[0], torch.tensor([3.0, 0.0]) / (5 + 1e-6))
+    torch.testing.assert_close(clipped[1], torch.tensor([[4.0]]) / (5 + 1e-6))
+    unchanged = clip_by_total_norm(grads, 10.0)  # below the bound: scale 1
+    assert all(torch.equal(a, b) for a, b in zip(unchanged, grads, strict=True))
+
+
+def test_eager_step_is_the_textbook_loop_exactly():
+    loss, reference = make_sd_loss(), make_sd_loss()
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    reference_optimizer = torch.optim.Adam(reference.parameters(), lr=1e-2)
+    step = MinibatchStep(loss, optimizer, max_grad_norm=0.5)
+    for minibatch in minibatches(loss, 3):
+        out = step(minibatch)
+        expected = textbook_step(reference, reference_optimizer, minibatch, 0.5)
+        assert torch.equal(out["loss_objective"], expected["loss_objective"])
+    for p, q in zip(loss.parameters(), reference.parameters(), strict=True):
+        assert torch.equal(p, q)
+
+
+@pytest.mark.parametrize("loss_class", [SDClipPPOLoss, SDESPOLoss])
+def test_compiled_step_equals_the_textbook_loop(loss_class):
+    loss, reference = make_sd_loss(loss_class), make_sd_loss(loss_class)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2, eps=1e-5)
+    reference_optimizer = torch.optim.Adam(reference.parameters(), lr=1e-2, eps=1e-5)
+    step = MinibatchStep(loss, optimizer, max_grad_norm=0.5, compile=True)
+    batches = minibatches(loss, 4)
+    for i, minibatch in enumerate(batches):
+        if i == 2:  # a learning-rate schedule writes the group's lr; the graph reads it
+            for group in (*optimizer.param_groups, *reference_optimizer.param_groups):
+                group["lr"] = 5e-3
+            torch.compiler.set_stance("fail_on_recompile")
+        try:
+            out = step(minibatch)
+        finally:
+            torch.compiler.set_stance("default")
+        expected = textbook_step(reference, reference_optimizer, minibatch, 0.5)
+        for key in ("loss_objective", "loss_critic", "kept_fraction"):
+            torch.testing.assert_close(out[key], expected[key], rtol=1e-5, atol=1e-6)
+        assert not out["loss_objective"].requires_grad
+    initial = make_sd_loss(loss_class).parameters()
+    for p, q, p0 in zip(loss.parameters(), reference.parameters(), initial, strict=True):
+        assert not torch.equal(p, p0), "the steps must move every parameter"
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    for p, q in zip(loss.parameters(), reference.parameters(), strict=True):
+        state, reference_state = optimizer.state[p], reference_optimizer.state[q]
+        assert float(state["step"]) == float(reference_state["step"]) == len(batches)
+        torch.testing.assert_close(state["exp_avg_sq"], reference_state["exp_avg_sq"])
+
+
+def test_compiled_step_resumes_from_a_loaded_optimizer_state():
+    loss = make_sd_loss()
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    step = MinibatchStep(loss, optimizer, max_grad_norm=0.5, compile=True)
+    first, second = minibatches(loss, 2)
+    step(first)
+    saved = copy.deepcopy((loss.state_dict(), optimizer.state_dict()))
+    step(second)
+
+    restored = make_sd_loss()
+    restored_optimizer = torch.optim.Adam(restored.parameters(), lr=1e-2)
+    restored.load_state_dict(saved[0])
+    restored_optimizer.load_state_dict(saved[1])  # new state tensors: read at every call
+    MinibatchStep(restored, restored_optimizer, max_grad_norm=0.5, compile=True)(second)
+    for p, q in zip(loss.parameters(), restored.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    ("make_optimizer", "error", "message"),
+    [
+        (lambda ps: torch.optim.SGD(ps, lr=0.1), TypeError, "SGD"),
+        (lambda ps: torch.optim.Adam(ps, amsgrad=True), ValueError, "amsgrad"),
+        (
+            lambda ps: torch.optim.Adam([{"params": ps[:1]}, {"params": ps[1:]}]),
+            ValueError,
+            "got 2",
+        ),
+    ],
+    ids=["not-adam", "amsgrad", "two-groups"],
+)
+def test_an_unsupported_optimizer_is_refused_by_name(make_optimizer, error, message):
+    loss = make_sd_loss()
+    with pytest.raises(error, match=message):
+        MinibatchStep(loss, make_optimizer(list(loss.parameters())), compile=True)
+
+
+def test_parameters_outside_the_loss_are_refused():
+    loss = make_sd_loss()
+    stranger = torch.nn.Parameter(torch.zeros(2))
+    with pytest.raises(ValueError, match=r"\[0\]"):
+        MinibatchStep(loss, torch.optim.Adam([stranger]), compile=True)

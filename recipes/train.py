@@ -32,7 +32,6 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives.value import GAE
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
@@ -41,6 +40,7 @@ from torchrl_sd.agents import make_agent
 from torchrl_sd.collectors import SimulatorCollector
 from torchrl_sd.config import (
     ConfigError,
+    make_advantage,
     make_loss,
     minibatch_keys,
     resolve_device,
@@ -87,9 +87,17 @@ def check_finite(iteration: int, averages: dict[str, float], module: torch.nn.Mo
 
 
 def mean_of(outputs: list[TensorDict]) -> dict[str, float]:
-    """Each scalar entry averaged over the iteration's optimizer steps (one host sync)."""
-    stacked = torch.stack([out.select(*outputs[0].keys()) for out in outputs]).float().mean(0)
-    return {key: value.item() for key, value in stacked.items() if value.numel() == 1}
+    """Each scalar entry averaged over the iteration's optimizer steps (one host sync).
+
+    Column by column: the outputs of one iteration share their keys, in the same order, and
+    stacking 320 TensorDicts (minibatch 64) would cost 10 ms.
+    """
+    keys = list(outputs[0].keys())
+    columns = zip(*(out.values() for out in outputs), strict=True)
+    means = [torch.stack(column).float().mean(0) for column in columns]
+    scalars = [(key, mean) for key, mean in zip(keys, means, strict=True) if mean.numel() == 1]
+    values = torch.stack([mean.reshape(()) for _, mean in scalars]).tolist()
+    return {key: value for (key, _), value in zip(scalars, values, strict=True)}
 
 
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
@@ -104,9 +112,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     actor, critic = make_agent(env)
     actor, critic = actor.to(device), critic.to(device)
     loss = make_loss(algo, actor, critic)
-    advantage_module = GAE(
-        gamma=algo.gamma, lmbda=algo.lmbda, value_network=critic, average_gae=False
-    )
+    advantage_module = make_advantage(algo, critic)
     is_trpo = algo.family == "trpo"
     # one step = loss forward, gradient, clipping, Adam; compile=true makes it one graph
     if is_trpo:  # the actor takes natural-gradient steps (update_actor); Adam trains the critic

@@ -18,7 +18,11 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict.nn import (
+    AddStateIndependentNormalScale,
+    ProbabilisticTensorDictSequential,
+    TensorDictModule,
+)
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import IndependentNormal
 
@@ -30,10 +34,13 @@ _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 class PolicySampler(Protocol):
     """Samples actions one step at a time and gives their log-probabilities once per batch.
 
-    ``step(observation) -> (action, saved)``: the action and the tensors the log-probability is
-    computed from; ``log_prob(actions, saved)``: the log-probabilities of a batch of steps, from
-    the ``saved`` tensors stacked like the actions.
+    ``start_batch()``: a batch begins, and the policy's parameters stay as they are until the
+    next call; ``step(observation) -> (action, saved)``: the action and the tensors the
+    log-probability is computed from; ``log_prob(actions, saved)``: the log-probabilities of a
+    batch of steps, from the ``saved`` tensors stacked like the actions.
     """
+
+    def start_batch(self) -> None: ...
 
     def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]: ...
 
@@ -83,6 +90,9 @@ def module_chain(module: torch.nn.Module) -> Callable[[torch.Tensor], Any]:
 class _PerStepLogProb:
     """A sampler whose ``step`` saves the log-probability itself."""
 
+    def start_batch(self) -> None:
+        """Nothing is kept from one batch to the next."""
+
     def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
         return saved[0]
 
@@ -126,11 +136,36 @@ class _GaussianSampler(_DistributionSampler):
 
     The same numbers as the distribution object, without building one at every step (most of a
     step's cost for a small policy); the log-probabilities of a whole batch are one computation.
+    A state-independent scale (``AddStateIndependentNormalScale`` ending the network) depends
+    only on the parameters and the shape of ``loc``, so it is computed once per batch.
     """
 
+    def __init__(self, actor: ProbabilisticTensorDictSequential) -> None:
+        super().__init__(actor)
+        self.scale_module: AddStateIndependentNormalScale | None = None
+        self._scale: torch.Tensor | None = None
+        module = actor.module[0].module
+        last = module[-1] if type(module) is torch.nn.Sequential else None
+        if (
+            type(last) is AddStateIndependentNormalScale
+            and not (last._forward_hooks or last._forward_pre_hooks)
+            and self.out_keys == ["loc", "scale"]
+        ):
+            self.loc_network = module_chain(module[:-1])
+            self.scale_module = last
+
+    def start_batch(self) -> None:
+        self._scale = None
+
     def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
-        parameters = self.parameters_of(observation)
-        loc, scale = torch.broadcast_tensors(parameters["loc"], parameters["scale"])
+        if self.scale_module is None:
+            parameters = self.parameters_of(observation)
+            loc, scale = torch.broadcast_tensors(parameters["loc"], parameters["scale"])
+        else:
+            loc = self.loc_network(observation)
+            if self._scale is None:
+                self._scale = self.scale_module(loc)[1]
+            scale = self._scale
         return loc + torch.empty_like(loc).normal_() * scale, (loc, scale)
 
     def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
@@ -219,6 +254,7 @@ class SimulatorCollector:
     def _rollout(self, observation: torch.Tensor) -> tuple[TensorDict, torch.Tensor]:
         env, device = self.env, self.device
         steps = self.frames_per_batch // env.batch_size[0]
+        self.sampler.start_batch()
         observations, next_observations, actions, saved = [], [], [], []
         # per-step NumPy outputs of the simulators, turned into tensors once per batch
         arrays: dict[str, list[np.ndarray]] = {

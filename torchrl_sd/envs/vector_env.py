@@ -203,7 +203,11 @@ class SimulatorVectorEnv(EnvBase):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Step every simulator; return the (transformed) rewards, done, terminated, truncated."""
         results = [sim.step(a) for sim, a in zip(self.simulators, actions, strict=True)]
-        self._running.raw_observation = np.stack([r[0] for r in results])
+        observations = [r[0] for r in results]
+        # a copy either way (a simulator may reuse its buffer); np.stack of one costs 5 us
+        self._running.raw_observation = (
+            observations[0][None].copy() if len(observations) == 1 else np.stack(observations)
+        )
         raw_reward = np.array([r[1] for r in results])
         terminated = np.array([r[2] for r in results])
         truncated = np.array([r[3] for r in results])

@@ -14,6 +14,7 @@ _EXPORTS: dict[str, str] = {
     "SDESPOLoss": "torchrl_sd.objectives.espo",
     "SDTRPOLoss": "torchrl_sd.objectives.trpo",
     "EarlyStopOnRatioDeviation": "torchrl_sd.hooks",
+    "MinibatchStep": "torchrl_sd.optim",
     "SampleDropoutTransform": "torchrl_sd.transforms",
     "apply_on_empty": "torchrl_sd.masks",
     "kl_dropout_mask": "torchrl_sd.masks",

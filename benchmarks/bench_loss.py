@@ -2,6 +2,7 @@
 
     python benchmarks/bench_loss.py            # many interleaved repeats, medians
     python benchmarks/bench_loss.py --compiled # and both forwards under torch.compile
+    python benchmarks/bench_loss.py --step     # and whole compiled steps, as the recipe runs them
     python benchmarks/bench_loss.py --quick    # a few seconds, for CI
 
 The actor and critic are the recipe's (``torchrl_sd.agents.make_agent`` on HalfCheetah-v5: 2x64
@@ -18,8 +19,11 @@ ratios spread around 1 and the dropout masks drop some samples, as they do late 
    losses of a pair are timed alternately (order swapped each repeat), ``--inner`` steps per
    sample; the table gives the median time per step of each and the ratio of the medians
    (target: at most 1.05), with the median of the paired ratios beside it. With ``--compiled``
-   each pair is timed again with both forwards wrapped in ``torch.compile`` (as the recipe's
-   default ``compile=true`` runs them), after the warm-up has compiled them.
+   each pair is timed again with both forwards wrapped in ``torch.compile``, after the warm-up
+   has compiled them. With ``--step`` each pair is timed as the recipe's default
+   ``compile=true`` runs it: one compiled :class:`~torchrl_sd.optim.MinibatchStep` (forward,
+   gradient, clipping at 0.5 and an Adam update, one graph) per step; the learning rate is 0,
+   so the parameters, and with them the ratios and the masks, stay as they are.
 2. One ``SDTRPOLoss.update_actor`` (the ``sd_trpo`` settings: rho 0.01, max KL 0.01, 10 CG
    iterations, damping 0.1, backtracking 0.5) on a batch of 2048 vs one PPO epoch (4 minibatches
    of 512: loss, backward, grad clip 0.5, Adam step) on the same batch, the parameters restored
@@ -45,6 +49,7 @@ from torchrl.objectives import ClipPPOLoss, LossModule, PPOLoss
 from torchrl_sd import SDClipPPOLoss, SDESPOLoss, SDTRPOLoss
 from torchrl_sd.agents import make_agent
 from torchrl_sd.envs import make_env
+from torchrl_sd.optim import MinibatchStep
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from single_file_ppo import machine_info, print_table  # noqa: E402
@@ -91,6 +96,13 @@ def forward_backward(loss: LossModule, data: TensorDict, *, compiled: bool = Fal
         total.backward()
 
     return step
+
+
+def fused_step(loss: LossModule, data: TensorDict) -> Step:
+    """One compiled ``MinibatchStep`` of ``loss`` on ``data``, with a zero learning rate."""
+    optimizer = torch.optim.Adam(loss.parameters(), lr=0.0)
+    step = MinibatchStep(loss, optimizer, max_grad_norm=0.5, compile=True)
+    return lambda: step(data)
 
 
 def time_pair(first: Step, second: Step, *, repeats: int, inner: int) -> dict[str, float]:
@@ -170,6 +182,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="also time each pair with both forwards under torch.compile, as the recipe runs them",
     )
+    parser.add_argument(
+        "--step",
+        action="store_true",
+        help="also time each pair as compiled MinibatchSteps (forward, gradient, clip, Adam)",
+    )
     parser.add_argument("--quick", "--smoke", action="store_true", help="a few repeats, for CI")
     args = parser.parse_args(argv)
     if args.quick:
@@ -184,26 +201,27 @@ def main(argv: list[str] | None = None) -> None:
     env = make_env("mujoco", "HalfCheetah-v5", seed=0, num_envs=1)
     n_obs = env.observation_spec["observation"].shape[-1]
 
-    pairs: list[tuple[str, Callable[[Any, Any], LossModule], Callable[[Any, Any], LossModule]]] = [
+    # functional=False for the steps, as the recipe builds its losses (MinibatchStep needs it)
+    pairs: list[tuple[str, Callable[..., LossModule], Callable[..., LossModule]]] = [
         (
             "SDClipPPOLoss(delta=1.0) / ClipPPOLoss",
-            lambda a, c: SDClipPPOLoss(a, c, delta=1.0, clip_epsilon=0.2, **COMMON),
-            lambda a, c: ClipPPOLoss(a, c, clip_epsilon=0.2, **COMMON),
+            lambda a, c, **kw: SDClipPPOLoss(a, c, delta=1.0, clip_epsilon=0.2, **COMMON, **kw),
+            lambda a, c, **kw: ClipPPOLoss(a, c, clip_epsilon=0.2, **COMMON, **kw),
         ),
         (
             "SDESPOLoss(delta=0.25) / PPOLoss",
-            lambda a, c: SDESPOLoss(a, c, delta=0.25, **COMMON),
-            lambda a, c: PPOLoss(a, c, **COMMON),
+            lambda a, c, **kw: SDESPOLoss(a, c, delta=0.25, **COMMON, **kw),
+            lambda a, c, **kw: PPOLoss(a, c, **COMMON, **kw),
         ),
         (
             "SDClipPPOLoss(delta=None) / ClipPPOLoss",
-            lambda a, c: SDClipPPOLoss(a, c, delta=None, clip_epsilon=0.2, **COMMON),
-            lambda a, c: ClipPPOLoss(a, c, clip_epsilon=0.2, **COMMON),
+            lambda a, c, **kw: SDClipPPOLoss(a, c, delta=None, clip_epsilon=0.2, **COMMON, **kw),
+            lambda a, c, **kw: ClipPPOLoss(a, c, clip_epsilon=0.2, **COMMON, **kw),
         ),
         (
             "SDESPOLoss(delta=None) / PPOLoss",
-            lambda a, c: SDESPOLoss(a, c, delta=None, **COMMON),
-            lambda a, c: PPOLoss(a, c, **COMMON),
+            lambda a, c, **kw: SDESPOLoss(a, c, delta=None, **COMMON, **kw),
+            lambda a, c, **kw: PPOLoss(a, c, **COMMON, **kw),
         ),
     ]
     print(
@@ -211,25 +229,28 @@ def main(argv: list[str] | None = None) -> None:
         "interleaved; medians)"
     )
     rows = []
-    modes = (False, True) if args.compiled else (False,)
-    for (name, make_sd, make_base), compiled in itertools.product(pairs, modes):
+    modes = ["eager", *(["compiled"] if args.compiled else []), *(["step"] if args.step else [])]
+    for (name, make_sd, make_base), mode in itertools.product(pairs, modes):
         for size in (64, 512):
-            sd_loss = make_sd(*make_networks(env))
-            base_loss = make_base(*make_networks(env))
+            sd_loss = make_sd(*make_networks(env), functional=mode != "step")
+            base_loss = make_base(*make_networks(env), functional=mode != "step")
             data = make_batch(
                 sd_loss.actor_network, size, seed=size, log_prob_noise=0.5, n_obs=n_obs
             )
             kept = float(sd_loss.dropout_mask(data).float().mean())
-            timing = time_pair(
-                forward_backward(sd_loss, data, compiled=compiled),
-                forward_backward(base_loss, data, compiled=compiled),
-                repeats=args.repeats,
-                inner=args.inner,
-            )
+            if mode == "step":
+                steps = fused_step(sd_loss, data), fused_step(base_loss, data)
+            else:
+                compiled = mode == "compiled"
+                steps = (
+                    forward_backward(sd_loss, data, compiled=compiled),
+                    forward_backward(base_loss, data, compiled=compiled),
+                )
+            timing = time_pair(*steps, repeats=args.repeats, inner=args.inner)
             rows.append(
                 [
                     name,
-                    "compiled" if compiled else "eager",
+                    mode,
                     str(size),
                     f"{kept:.2f}",
                     f"{1e3 * timing['first']:.3f}",
@@ -243,7 +264,7 @@ def main(argv: list[str] | None = None) -> None:
         rows,
         [
             "pair (SD / TorchRL)",
-            "forward",
+            "timed",
             "minibatch",
             "kept",
             "SD ms",

@@ -203,7 +203,7 @@ def test_delta_none_equals_torchrl_clip_ppo(distribution, reduction, functional)
     ids=["SDClipPPOLoss", "SDESPOLoss"],
 )
 def test_compiled_forward_equals_eager(make_loss):
-    # the recipe's default compile=true runs torch.compile(loss); masks and all
+    # the compiled loss forward (MinibatchStep compiles it with the rest of the step); masks and all
     actor, critic = make_actor(), make_critic()
     ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)
     batch = make_batch(actor)

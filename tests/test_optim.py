@@ -125,6 +125,12 @@ def test_an_unsupported_optimizer_is_refused_by_name(make_optimizer, error, mess
         MinibatchStep(loss, make_optimizer(list(loss.parameters())), compile=True)
 
 
+def test_a_functional_loss_is_refused_when_compiled():
+    loss = SDClipPPOLoss(make_actor(), make_critic(), delta=0.3)  # functional=True by default
+    with pytest.raises(ValueError, match="functional=False"):
+        MinibatchStep(loss, torch.optim.Adam(loss.parameters()), compile=True)
+
+
 def test_parameters_outside_the_loss_are_refused():
     loss = make_sd_loss()
     stranger = torch.nn.Parameter(torch.zeros(2))

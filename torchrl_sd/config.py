@@ -218,7 +218,7 @@ def minibatch_keys(loss: LossModule) -> list[NestedKey]:
     """The entries a minibatch step of ``loss`` reads, once the batch has its advantages.
 
     A collected batch carries more (next observations, rewards, episode statistics). Storing
-    only these in the replay buffer makes each ``sample()`` and each compiled loss call cheaper,
+    only these in the replay buffer makes each ``sample()`` and each compiled step cheaper,
     and changes nothing else: select them with ``batch.select(*keys, strict=False)``, as the
     optional precomputed dropout mask may be absent.
     """

@@ -61,7 +61,8 @@ class MinibatchStep:
     call, so schedules that assign ``group["lr"]`` work unchanged.
 
     Args:
-        loss: a TorchRL loss module whose parameters include the optimizer's.
+        loss: a TorchRL loss module whose parameters include the optimizer's (built with
+            ``functional=False`` when compiled, as :func:`torchrl_sd.config.make_loss` does).
         optimizer: a :class:`torch.optim.Adam` with one parameter group (any Adam setting but
             ``amsgrad`` and ``differentiable`` when compiled).
 
@@ -106,6 +107,11 @@ class MinibatchStep:
             )
         group = optimizer.param_groups[0]
         if compile:
+            if loss.functional:
+                raise ValueError(
+                    "compile=True needs a loss built with functional=False: a functional "
+                    "loss swaps its parameters in at every call, which torch.func cannot trace."
+                )
             if type(optimizer) is not torch.optim.Adam:
                 raise TypeError(
                     f"compile=True traces torch.optim.Adam's update, got {type(optimizer).__name__}."

@@ -58,6 +58,17 @@ def test_eager_step_is_the_textbook_loop_exactly():
         assert torch.equal(p, q)
 
 
+def test_eager_step_takes_any_optimizer():
+    loss, reference = make_sd_loss(), make_sd_loss()
+    step = MinibatchStep(loss, torch.optim.SGD(loss.parameters(), lr=0.1), max_grad_norm=0.5)
+    reference_optimizer = torch.optim.SGD(reference.parameters(), lr=0.1)
+    minibatch = minibatches(loss, 1)[0]
+    step(minibatch)
+    textbook_step(reference, reference_optimizer, minibatch, 0.5)
+    for p, q in zip(loss.parameters(), reference.parameters(), strict=True):
+        assert torch.equal(p, q)
+
+
 @pytest.mark.parametrize("loss_class", [SDClipPPOLoss, SDESPOLoss])
 def test_compiled_step_equals_the_textbook_loop(loss_class):
     loss, reference = make_sd_loss(loss_class), make_sd_loss(loss_class)

@@ -124,16 +124,16 @@ class MinibatchStep:
         self.max_grad_norm = max_grad_norm
         self.parameters: list[torch.nn.Parameter] = list(group["params"])
         self._compiled = compile
-        # Adam's settings, read once: in the graph, a Python number is a constant to guard on
-        self._adam_settings = {
-            "beta1": group["betas"][0],
-            "beta2": group["betas"][1],
-            "weight_decay": group["weight_decay"],
-            "eps": group["eps"],
-            "maximize": group["maximize"],
-            "decoupled_weight_decay": group.get("decoupled_weight_decay", False),
-        }
         if compile:
+            # Adam's settings, read once: in the graph, a Python number is a constant to guard on
+            self._adam_settings = {
+                "beta1": group["betas"][0],
+                "beta2": group["betas"][1],
+                "weight_decay": group["weight_decay"],
+                "eps": group["eps"],
+                "maximize": group["maximize"],
+                "decoupled_weight_decay": group.get("decoupled_weight_decay", False),
+            }
             stateless = _Stateless(loss)
             name_of = {id(p): name for name, p in torch.nn.Module.named_parameters(stateless)}
             missing = [i for i, p in enumerate(self.parameters) if id(p) not in name_of]

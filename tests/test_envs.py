@@ -183,3 +183,18 @@ def test_module_chain_equals_the_module_and_respects_hooks():
     assert module_chain(net) is net
     module_chain(net)(x)
     assert calls == [1]
+
+
+def test_the_collector_follows_parameter_updates_between_batches():
+    # the state-independent scale is computed once per batch: a batch after an optimizer step
+    # must be sampled, and scored, with the updated scale
+    env = make_env("mujoco", "Hopper-v5", seed=0)
+    actor, _ = make_agent(env)
+    batches = iter(SimulatorCollector(env, actor, frames_per_batch=16, total_frames=32))
+    next(batches)
+    with torch.no_grad():
+        actor.module[0].module[-1].state_independent_scale.add_(1.0)  # in place, as Adam does
+    second = next(batches)
+    with torch.no_grad():
+        expected = actor.get_dist(second.clone()).log_prob(second["action"])
+    torch.testing.assert_close(second["action_log_prob"], expected)

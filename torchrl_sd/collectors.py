@@ -150,6 +150,7 @@ class _GaussianSampler(_DistributionSampler):
             type(last) is AddStateIndependentNormalScale
             and not (last._forward_hooks or last._forward_pre_hooks)
             and self.out_keys == ["loc", "scale"]
+            and self.argument_of == {"loc": "loc", "scale": "scale"}
         ):
             self.loc_network = module_chain(module[:-1])
             self.scale_module = last

@@ -99,6 +99,27 @@ def test_compiled_step_equals_the_textbook_loop(loss_class):
         torch.testing.assert_close(state["exp_avg_sq"], reference_state["exp_avg_sq"])
 
 
+def test_a_loss_dynamo_cannot_trace_whole_falls_back_to_the_compiled_forward():
+    # TorchRL's OneHotCategorical (the Atari policy's distribution) stops Dynamo's full trace
+    def one_hot_loss():
+        actor, critic = make_actor("one_hot"), make_critic()
+        return SDClipPPOLoss(actor, critic, delta=0.3, normalize_advantage=True, functional=False)
+
+    loss, reference = one_hot_loss(), one_hot_loss()
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    reference_optimizer = torch.optim.Adam(reference.parameters(), lr=1e-2)
+    step = MinibatchStep(loss, optimizer, max_grad_norm=0.5, compile=True)
+    batches = minibatches(loss, 2)
+    with pytest.warns(UserWarning, match="cannot be traced as one graph"):
+        out = step(batches[0])
+    expected = textbook_step(reference, reference_optimizer, batches[0], 0.5)
+    torch.testing.assert_close(out["loss_objective"], expected["loss_objective"])
+    step(batches[1])
+    textbook_step(reference, reference_optimizer, batches[1], 0.5)
+    for p, q in zip(loss.parameters(), reference.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
 def test_compiled_step_resumes_from_a_loaded_optimizer_state():
     loss = make_sd_loss()
     optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)

@@ -11,7 +11,8 @@ traces the whole step, loss, gradients (``torch.func.grad``), clipping and
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -57,7 +58,9 @@ class MinibatchStep:
     ``torch.optim.adam.adam`` on the optimizer's own state (so ``optimizer.state_dict()`` and
     checkpoints work as usual). It matches the eager step to float rounding; the compiled graph
     is built on the first call (seconds on a CPU) and reused while the minibatch's keys, shapes
-    and dtypes stay the same. The learning rate is read from ``optimizer.param_groups`` at every
+    and dtypes stay the same. A loss that Dynamo cannot trace whole (TorchRL's
+    ``OneHotCategorical``, the Atari policy's, is one) falls back, with a warning, to its forward
+    compiled alone and the eager backward, clipping and ``optimizer.step()``. The learning rate is read from ``optimizer.param_groups`` at every
     call, so schedules that assign ``group["lr"]`` work unchanged.
 
     Args:
@@ -123,7 +126,9 @@ class MinibatchStep:
         self.loss_keys = tuple(loss_keys)
         self.max_grad_norm = max_grad_norm
         self.parameters: list[torch.nn.Parameter] = list(group["params"])
-        self._compiled = compile
+        self._forward: Callable[[TensorDictBase], TensorDictBase] = loss
+        self._graph: Callable[..., TensorDictBase] | None = None
+        self._traced = False
         if compile:
             # Adam's settings, read once: in the graph, a Python number is a constant to guard on
             self._adam_settings = {
@@ -149,18 +154,34 @@ class MinibatchStep:
             self._graph = torch.compile(self._fused_step, fullgraph=True)
 
     def __call__(self, minibatch: TensorDictBase) -> TensorDictBase:
-        if not self._compiled:
+        if self._graph is None:
             return self._eager_step(minibatch)
         self._lr.fill_(self.optimizer.param_groups[0]["lr"])
         exp_avgs, exp_avg_sqs, steps = self._adam_state()
-        return self._graph(minibatch, exp_avgs, exp_avg_sqs, steps, self._lr)
+        try:
+            out = self._graph(minibatch, exp_avgs, exp_avg_sqs, steps, self._lr)
+        except torch._dynamo.exc.Unsupported as error:
+            if self._traced:
+                raise
+            # raised while tracing, before the graph ran: nothing has been updated yet
+            reason = str(error).splitlines()[0]
+            warnings.warn(
+                f"MinibatchStep: this loss cannot be traced as one graph ({reason}); "
+                "compiling its forward alone, with eager backward, clipping and Adam.",
+                stacklevel=2,
+            )
+            self._graph = None
+            self._forward = torch.compile(self.loss)
+            return self._eager_step(minibatch)
+        self._traced = True
+        return out
 
     def total_loss(self, out: TensorDictBase) -> torch.Tensor:
         """The sum of the ``loss_keys`` entries of a loss output (the minimised quantity)."""
         return sum(out[key] for key in self.loss_keys if key in out.keys())
 
     def _eager_step(self, minibatch: TensorDictBase) -> TensorDictBase:
-        out = self.loss(minibatch)
+        out = self._forward(minibatch)
         self.optimizer.zero_grad()
         self.total_loss(out).backward()
         if self.max_grad_norm is not None:

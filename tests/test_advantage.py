@@ -14,7 +14,11 @@ GAMMA, LMBDA = 0.99, 0.95
 
 
 def hand_gae(value, next_value, reward, terminated, done):
-    """A_t = d_t + gamma lambda (1 - done_t) A_{t+1}, d_t = r_t + gamma (1 - term_t) V(s'_t) - V(s_t)."""
+    """A_t = d_t + gamma lambda (1 - done_t) A_{t+1}.
+
+    d_t = r_t + gamma (1 - terminated_t) V(s'_t) - V(s_t): a truncation bootstraps, a
+    termination does not.
+    """
     advantage = torch.zeros_like(reward)
     following = torch.zeros_like(reward[:, 0])
     for t in reversed(range(reward.shape[1])):

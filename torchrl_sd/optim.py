@@ -38,7 +38,10 @@ class _Stateless(torch.nn.Module):
 
 
 def clip_by_total_norm(grads: list[torch.Tensor], max_norm: float) -> list[torch.Tensor]:
-    """``grads`` scaled by ``min(1, max_norm / (||grads|| + 1e-6))``, as ``clip_grad_norm_`` does."""
+    """``grads`` scaled by ``min(1, max_norm / (||grads|| + 1e-6))``, as ``clip_grad_norm_``.
+
+    Functional: the compiled step holds its gradients as values, not in ``.grad``.
+    """
     total_norm = torch.nn.utils.get_total_norm(grads)
     scale = torch.clamp(max_norm / (total_norm + 1e-6), max=1.0)
     return [grad * scale for grad in grads]
@@ -60,8 +63,9 @@ class MinibatchStep:
     is built on the first call (seconds on a CPU) and reused while the minibatch's keys, shapes
     and dtypes stay the same. A loss that Dynamo cannot trace whole (TorchRL's
     ``OneHotCategorical``, the Atari policy's, is one) falls back, with a warning, to its forward
-    compiled alone and the eager backward, clipping and ``optimizer.step()``. The learning rate is read from ``optimizer.param_groups`` at every
-    call, so schedules that assign ``group["lr"]`` work unchanged.
+    compiled alone and the eager backward, clipping and ``optimizer.step()``. The learning rate
+    is read from ``optimizer.param_groups`` at every call, so schedules that assign
+    ``group["lr"]`` work unchanged.
 
     Args:
         loss: a TorchRL loss module whose parameters include the optimizer's (built with
@@ -116,9 +120,8 @@ class MinibatchStep:
                     "loss swaps its parameters in at every call, which torch.func cannot trace."
                 )
             if type(optimizer) is not torch.optim.Adam:
-                raise TypeError(
-                    f"compile=True traces torch.optim.Adam's update, got {type(optimizer).__name__}."
-                )
+                name = type(optimizer).__name__
+                raise TypeError(f"compile=True traces torch.optim.Adam's update, got {name}.")
             for flag in ("amsgrad", "differentiable"):
                 if group[flag]:
                     raise ValueError(f"compile=True does not support Adam with {flag}=True.")

@@ -5,7 +5,7 @@
 
 For each N, in one process with one torch thread, interleaved over ``--repeats`` rounds (medians):
 
-* ``collector``: :class:`~torchrl_sd.collectors.SimulatorCollector` over ``make_env`` (the recipe's
+* ``collector``: :class:`~torchrl_sd.training.collectors.SimulatorCollector` over ``make_env`` (the recipe's
   environment: N in-process HalfCheetah-v5 simulators, observation normalisation, reward
   scaling) with the actor of ``make_agent``, batches of 2048 frames as in the recipe;
 * ``single-file``: the rollout of ``benchmarks/single_file_ppo.py`` (CleanRL's wrappers on a
@@ -48,9 +48,9 @@ def random_actions(steps: int, num_envs: int, seed: int) -> np.ndarray:
 
 def measure_collector(num_envs: int, frames: int, frames_per_batch: int) -> Measure:
     """Frames/s of SimulatorCollector with the recipe's actor, ``frames`` frames per call."""
-    from torchrl_sd.agents import make_agent
-    from torchrl_sd.collectors import SimulatorCollector
-    from torchrl_sd.envs import make_env
+    from torchrl_sd.training.agents import make_agent
+    from torchrl_sd.training.collectors import SimulatorCollector
+    from torchrl_sd.training.envs import make_env
 
     env = make_env("mujoco", ENV_ID, seed=0, num_envs=num_envs)
     actor, _ = make_agent(env)

@@ -141,7 +141,7 @@ class TimedCollector:
 
 def time_recipe(cfg: Any) -> dict[str, Any]:
     """Run the recipe's own ``train`` (in a scratch run directory) with a timed collector."""
-    from torchrl_sd.run_files import read_metrics
+    from torchrl_sd.training.run_files import read_metrics
 
     recipe = load_recipe()
     build = recipe.make_collector

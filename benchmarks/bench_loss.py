@@ -5,7 +5,7 @@
     python benchmarks/bench_loss.py --step     # and whole compiled steps, as the recipe runs them
     python benchmarks/bench_loss.py --quick    # a few seconds, for CI
 
-The actor and critic are the recipe's (``torchrl_sd.agents.make_agent`` on HalfCheetah-v5: 2x64
+The actor and critic are the recipe's (``torchrl_sd.training.agents.make_agent`` on HalfCheetah-v5: 2x64
 tanh MLPs, state-independent log-std); each loss gets its own copy of the same initial weights.
 The minibatches are fixed TensorDicts (observation, action, action_log_prob, advantage,
 value_target) of 64 and 512 samples whose stored log-probabilities are perturbed, so that the
@@ -47,9 +47,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss, LossModule, PPOLoss
 
 from torchrl_sd import SDClipPPOLoss, SDESPOLoss, SDTRPOLoss
-from torchrl_sd.agents import make_agent
-from torchrl_sd.envs import make_env
 from torchrl_sd.optim import MinibatchStep
+from torchrl_sd.training.agents import make_agent
+from torchrl_sd.training.envs import make_env
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from single_file_ppo import machine_info, print_table  # noqa: E402

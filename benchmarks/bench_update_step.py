@@ -31,10 +31,10 @@ import torch
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
 from torchrl.objectives.value import GAE
 
-from torchrl_sd.agents import make_agent
-from torchrl_sd.config import make_loss, minibatch_keys
-from torchrl_sd.envs import make_env
 from torchrl_sd.optim import MinibatchStep
+from torchrl_sd.training.agents import make_agent
+from torchrl_sd.training.builders import make_loss, minibatch_keys
+from torchrl_sd.training.envs import make_env
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_end_to_end import SETTINGS, load_recipe, print_machine, recipe_config  # noqa: E402

@@ -9,9 +9,9 @@ NumPy arrays, plain tensors and one ``nn.Module``: no TensorDict, no TorchRL. It
   clip 10). The wrappers are the single-environment ones, applied inside each environment:
   Gymnasium's vector ``NormalizeObservation`` only accepts next-step autoreset, which inserts one
   action-less transition per episode; same-step autoreset keeps every frame a real transition
-  (as the recipe's :class:`~torchrl_sd.envs.SimulatorVectorEnv`) and gives the final observation
+  (as the recipe's :class:`~torchrl_sd.training.envs.SimulatorVectorEnv`) and gives the final observation
   of an episode for bootstrapping a truncation.
-* the networks of ``torchrl_sd.agents.make_agent``: separate 2x64 tanh MLPs, orthogonal init
+* the networks of ``torchrl_sd.training.agents.make_agent``: separate 2x64 tanh MLPs, orthogonal init
   (sqrt 2, policy head 0.01, value head 1.0), a state-independent log-std initialised at 0;
 * GAE (gamma 0.99, lambda 0.95) after the rollout, with the critic on the whole batch and
   truncated episodes bootstrapped from their final observation (TorchRL's ``GAE``);

@@ -12,7 +12,7 @@ total_frames: ${env.total_frames}
 num_envs: ${env.num_envs}
 threads: 1              # torch threads per run; a sweep on 2 cores wants 1 per job
 compile: true           # one torch.compile graph per minibatch step: same algorithm, faster (docs/performance.md)
-collector: fast         # fast (torchrl_sd.collectors.SimulatorCollector) | torchrl (TorchRL's Collector): same batches
+collector: fast         # fast (torchrl_sd.training.collectors.SimulatorCollector) | torchrl (TorchRL's Collector): same batches
 progress: true          # tqdm progress bar (frames, frames/s, recent return)
 
 eval:

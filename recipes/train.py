@@ -36,19 +36,12 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from torchrl_sd import EarlyStopOnRatioDeviation
-from torchrl_sd.agents import make_agent
-from torchrl_sd.collectors import SimulatorCollector
-from torchrl_sd.config import (
-    ConfigError,
-    make_advantage,
-    make_loss,
-    minibatch_keys,
-    resolve_device,
-    validate_config,
-)
-from torchrl_sd.envs import make_env
 from torchrl_sd.optim import MinibatchStep
-from torchrl_sd.run_files import (
+from torchrl_sd.training.agents import make_agent
+from torchrl_sd.training.builders import make_advantage, make_loss, minibatch_keys
+from torchrl_sd.training.collectors import SimulatorCollector
+from torchrl_sd.training.envs import make_env
+from torchrl_sd.training.run_files import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
     METRIC_COLUMNS,
@@ -58,6 +51,7 @@ from torchrl_sd.run_files import (
     read_summary,
     write_summary,
 )
+from torchrl_sd.training.validation import ConfigError, resolve_device, validate_config
 
 
 class NonFiniteError(RuntimeError):
@@ -288,7 +282,7 @@ def make_logger(cfg: DictConfig, run_dir: Path) -> Any:
 
 def final_summary(run_dir: Path) -> dict[str, Any]:
     """Final training return (mean over the last 10 iterations with episodes) and last eval."""
-    from torchrl_sd.run_files import read_metrics
+    from torchrl_sd.training.run_files import read_metrics
 
     rows = read_metrics(run_dir)
     returns = [r["train_return"] for r in rows if r["train_return"] is not None][-10:]

@@ -13,7 +13,7 @@ from typing import Any
 
 import yaml
 
-from torchrl_sd.run_files import METRIC_COLUMNS
+from torchrl_sd.training.run_files import METRIC_COLUMNS
 
 TRAIN = Path(__file__).resolve().parents[1] / "recipes" / "train.py"
 
@@ -173,7 +173,7 @@ def check_completed_run(
     frames: int = 2048,
     frames_per_batch: int = 2048,
 ) -> list[dict[str, str]]:
-    """Assert a finished run's files follow ``torchrl_sd.run_files``; return the metric rows."""
+    """Assert a finished run's files follow ``torchrl_sd.training.run_files``; return the metric rows."""
     assert (run_dir / "checkpoints" / "last.pt").is_file(), "no checkpoints/last.pt"
 
     config = read_config(run_dir)

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.modules import ValueOperator
 
-from torchrl_sd.config import make_advantage
+from torchrl_sd.training.builders import make_advantage
 
 GAMMA, LMBDA = 0.99, 0.95
 

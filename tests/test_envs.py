@@ -8,9 +8,9 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_sd.agents import make_agent
-from torchrl_sd.collectors import SimulatorCollector
-from torchrl_sd.envs import RunningMeanStd, make_env
+from torchrl_sd.training.agents import make_agent
+from torchrl_sd.training.collectors import SimulatorCollector
+from torchrl_sd.training.envs import RunningMeanStd, make_env
 
 TASKS = [("mujoco", "Hopper-v5"), ("dmc", "walker-walk"), ("atari", "ALE/Pong-v5")]
 
@@ -165,7 +165,7 @@ def test_frames_per_batch_must_divide_among_envs():
 
 
 def test_module_chain_equals_the_module_and_respects_hooks():
-    from torchrl_sd.collectors import module_chain
+    from torchrl_sd.training.collectors import module_chain
 
     torch.manual_seed(0)
     net = torch.nn.Sequential(

@@ -10,7 +10,7 @@ from conftest import make_actor, make_batch, make_critic
 from torchrl.objectives import ClipPPOLoss, PPOLoss
 
 from torchrl_sd import SDClipPPOLoss, SDESPOLoss, SDTRPOLoss
-from torchrl_sd.config import minibatch_keys
+from torchrl_sd.training.builders import minibatch_keys
 
 EPS = 0.2
 

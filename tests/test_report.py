@@ -22,7 +22,7 @@ from torchrl_sd.report.reference import (
     read_packaged_text,
 )
 from torchrl_sd.report.runs import find_run_dirs, load_run
-from torchrl_sd.run_files import METRIC_COLUMNS
+from torchrl_sd.training.run_files import METRIC_COLUMNS
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

@@ -1,7 +1,9 @@
 """Sample dropout for deep policy optimization, as native TorchRL components.
 
-The public names are imported lazily (PEP 562), so that ``torchrl_sd.report`` and the other
-torch-free parts start without importing torch and TorchRL.
+This is the library: it needs torch, tensordict and TorchRL only, and nothing in it imports the
+recipes' application (the ``training`` and ``report`` subpackages, behind the package's extras).
+The public names are imported lazily (PEP 562), so that the torch-free report tool starts without
+importing torch and TorchRL.
 """
 
 from __future__ import annotations

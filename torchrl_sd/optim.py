@@ -69,7 +69,7 @@ class MinibatchStep:
 
     Args:
         loss: a TorchRL loss module whose parameters include the optimizer's (built with
-            ``functional=False`` when compiled, as :func:`torchrl_sd.config.make_loss` does).
+            ``functional=False`` when compiled, as the recipes build it).
         optimizer: a :class:`torch.optim.Adam` with one parameter group (any Adam setting but
             ``amsgrad`` and ``differentiable`` when compiled).
 
@@ -83,9 +83,16 @@ class MinibatchStep:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl_sd import SDClipPPOLoss
-        >>> from torchrl_sd.agents import make_agent
-        >>> from torchrl_sd.envs import make_env
-        >>> actor, critic = make_agent(make_env("mujoco", "Hopper-v5", seed=0))
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(
+        ...         torch.nn.Sequential(MLP(in_features=11, out_features=6), NormalParamExtractor()),
+        ...         in_keys=["observation"], out_keys=["loc", "scale"],
+        ...     ),
+        ...     in_keys=["loc", "scale"], distribution_class=TanhNormal, return_log_prob=True,
+        ... )
+        >>> critic = ValueOperator(MLP(in_features=11, out_features=1), in_keys=["observation"])
         >>> loss = SDClipPPOLoss(actor, critic, delta=0.5, functional=False)
         >>> optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
         >>> step = MinibatchStep(loss, optimizer, max_grad_norm=0.5)

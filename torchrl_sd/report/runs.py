@@ -1,4 +1,4 @@
-"""Finding and reading run directories (layout: :mod:`torchrl_sd.run_files`), tolerating bad ones.
+"""Finding and reading run directories (layout: :mod:`torchrl_sd.training.run_files`), tolerating bad ones.
 
 A run whose files are missing or corrupt is loaded with its ``problems`` listed instead of raising,
 so that one bad run does not stop a report.
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from torchrl_sd.report.stats import final_return
-from torchrl_sd.run_files import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
+from torchrl_sd.training.run_files import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 
 #: The baseline of each algorithm name, used when a config has no ``algo.baseline``.
 BASELINES: dict[str, str] = {

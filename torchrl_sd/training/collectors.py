@@ -1,4 +1,4 @@
-"""A lean on-policy collector for :class:`~torchrl_sd.envs.SimulatorVectorEnv`.
+"""A lean on-policy collector for :class:`~torchrl_sd.training.envs.SimulatorVectorEnv`.
 
 TorchRL's :class:`~torchrl.collectors.Collector` builds, checks and copies TensorDicts at every
 environment step; on a CPU with one small MLP policy that overhead, not the physics, sets the
@@ -26,7 +26,7 @@ from tensordict.nn import (
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import IndependentNormal
 
-from torchrl_sd.envs.vector_env import SimulatorVectorEnv
+from torchrl_sd.training.envs.vector_env import SimulatorVectorEnv
 
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
@@ -213,8 +213,8 @@ class SimulatorCollector:
         device: where the policy runs and the batch is stored.
 
     Examples:
-        >>> from torchrl_sd.agents import make_agent
-        >>> from torchrl_sd.envs import make_env
+        >>> from torchrl_sd.training.agents import make_agent
+        >>> from torchrl_sd.training.envs import make_env
         >>> env = make_env("mujoco", "Hopper-v5", seed=0, num_envs=2)
         >>> actor, _ = make_agent(env)
         >>> batch = next(iter(SimulatorCollector(env, actor, frames_per_batch=8, total_frames=8)))

@@ -6,9 +6,9 @@ from typing import Literal
 
 import torch
 
-from torchrl_sd.envs.normalization import RunningMeanStd
-from torchrl_sd.envs.simulators import DMControlSimulator, GymnasiumSimulator, Simulator
-from torchrl_sd.envs.vector_env import SimulatorVectorEnv
+from torchrl_sd.training.envs.normalization import RunningMeanStd
+from torchrl_sd.training.envs.simulators import DMControlSimulator, GymnasiumSimulator, Simulator
+from torchrl_sd.training.envs.vector_env import SimulatorVectorEnv
 
 Family = Literal["mujoco", "dmc", "atari"]
 FAMILIES: tuple[str, ...] = ("mujoco", "dmc", "atari")
@@ -35,7 +35,7 @@ def make_env(
 
     Continuous control: observations standardised with running statistics and clipped at 10,
     rewards divided by the running std of the discounted return and clipped at 10. Atari: the
-    standard preprocessing (see :class:`~torchrl_sd.envs.GymnasiumSimulator`) and sign-clipped
+    standard preprocessing (see :class:`~torchrl_sd.training.envs.GymnasiumSimulator`) and sign-clipped
     rewards. Simulator ``i`` is seeded with ``seed + i``. Episode returns are always raw.
     """
     if family not in FAMILIES:

@@ -19,8 +19,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_sd.envs.normalization import RunningMeanStd
-from torchrl_sd.envs.simulators import Simulator
+from torchrl_sd.training.envs.normalization import RunningMeanStd
+from torchrl_sd.training.envs.simulators import Simulator
 
 RewardTransform = Literal["scale", "sign", "none"]
 
@@ -241,7 +241,7 @@ class SimulatorVectorEnv(EnvBase):
         return out
 
     def _set_seed(self, seed: int | None) -> None:
-        """Simulators are seeded when they are made; see :func:`torchrl_sd.envs.make_env`."""
+        """Simulators are seeded when they are made; see :func:`torchrl_sd.training.envs.make_env`."""
 
     # -- state --------------------------------------------------------------------------------
 

@@ -16,7 +16,7 @@ import numpy as np
 
 
 class Simulator(Protocol):
-    """What :class:`~torchrl_sd.envs.SimulatorVectorEnv` needs of one environment."""
+    """What :class:`~torchrl_sd.training.envs.SimulatorVectorEnv` needs of one environment."""
 
     observation_shape: tuple[int, ...]
     observation_dtype: np.dtype

@@ -1,0 +1,93 @@
+"""From a checked recipe configuration to the loss module and the advantage estimator.
+
+The functions take any mapping with attribute access (an OmegaConf ``DictConfig`` from the
+recipes, or a ``types.SimpleNamespace``), so a user can build the same objects in their own
+pipeline; check the configuration first with
+:func:`~torchrl_sd.training.validation.validate_config`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from tensordict import NestedKey
+from tensordict.nn import TensorDictModule
+from torchrl.modules import ProbabilisticActor
+from torchrl.objectives import LossModule
+from torchrl.objectives.value import GAE
+
+from torchrl_sd.objectives.espo import SDESPOLoss
+from torchrl_sd.objectives.ppo import SDClipPPOLoss
+from torchrl_sd.objectives.trpo import SDTRPOLoss
+
+
+def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) -> LossModule:
+    """The loss of ``algo.family`` with the paper's settings from ``algo`` (see ``conf/algo``)."""
+    dropout = algo.dropout
+    if algo.family == "trpo":
+        return SDTRPOLoss(
+            actor,
+            critic,
+            rho=dropout.rho,
+            max_kl=algo.max_kl,
+            cg_iterations=algo.cg_iterations,
+            cg_damping=algo.cg_damping,
+            line_search_steps=algo.line_search_steps,
+            backtrack_coeff=algo.backtrack_coeff,
+            critic_dropout=dropout.critic_dropout,
+            on_empty=dropout.on_empty,
+            normalize_advantage=algo.normalize_advantage,
+            functional=False,
+        )
+    common = dict(
+        delta=dropout.delta,
+        side=dropout.side,
+        critic_dropout=dropout.critic_dropout,
+        on_empty=dropout.on_empty,
+        critic_coeff=algo.critic_coeff,
+        entropy_coeff=algo.entropy_coeff,
+        loss_critic_type="l2",
+        normalize_advantage=algo.normalize_advantage,
+        # no target parameters are needed: skip swapping functional parameters in every call
+        functional=False,
+    )
+    if algo.family == "espo":
+        return SDESPOLoss(actor, critic, **common)
+    return SDClipPPOLoss(actor, critic, clip_epsilon=algo.clip_epsilon, **common)
+
+
+def make_advantage(algo: Any, critic: TensorDictModule) -> GAE:
+    """GAE(``algo.gamma``, ``algo.lmbda``) with ``critic``; truncated episodes are bootstrapped.
+
+    Vectorised: TorchRL's default (``vectorized=None``) runs the backward recursion as a Python
+    loop over the time steps, about 7 times slower on a 2,048-step batch, to the same values up
+    to float32 rounding.
+    """
+    return GAE(
+        gamma=algo.gamma,
+        lmbda=algo.lmbda,
+        value_network=critic,
+        average_gae=False,
+        vectorized=True,
+    )
+
+
+def minibatch_keys(loss: LossModule) -> list[NestedKey]:
+    """The entries a minibatch step of ``loss`` reads, once the batch has its advantages.
+
+    A collected batch carries more (next observations, rewards, episode statistics). Storing
+    only these in the replay buffer makes each ``sample()`` and each compiled step cheaper,
+    and changes nothing else: select them with ``batch.select(*keys, strict=False)``, as the
+    optional precomputed dropout mask may be absent.
+    """
+    keys = loss.tensor_keys
+    wanted = [
+        *loss.actor_network.in_keys,
+        *loss.critic_network.in_keys,
+        keys.action,
+        keys.sample_log_prob,
+        keys.advantage,
+        keys.value_target,
+        keys.sample_dropout_mask,
+    ]
+    return list(dict.fromkeys(wanted))

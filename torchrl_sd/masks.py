@@ -116,3 +116,140 @@ def apply_on_empty(
         return kept
     fallback = torch.ones_like(kept) if valid is None else valid
     return torch.where(kept.any(), kept, fallback)
+
+
+# -- criteria that read the ratio distribution (beyond the paper) ------------------------------
+
+
+def check_fraction(name: str, value: float) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is a number in ``(0, 1]``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 1:
+        raise ValueError(f"{name} must be a number in (0, 1], got {value!r}.")
+
+
+def ratio_deviation(log_ratio: torch.Tensor, side: Side = "both") -> torch.Tensor:
+    """The deviation of ``r = exp(log_ratio)`` from 1 that a ``side`` of dropout penalises.
+
+    ``|r - 1|`` for ``"both"``, ``max(1 - r, 0)`` for ``"left"`` (ratios that are too small),
+    ``max(r - 1, 0)`` for ``"right"`` (too large). It is never negative, and
+    :func:`ratio_dropout_mask` keeps exactly the samples whose deviation is below ``delta``.
+
+    Examples:
+        >>> import torch
+        >>> log_ratio = torch.tensor([0.0, 0.5, -0.5]).log1p()  # r = 1, 1.5, 0.5
+        >>> ratio_deviation(log_ratio)
+        tensor([0.0000, 0.5000, 0.5000])
+        >>> ratio_deviation(log_ratio, side="right")
+        tensor([0.0000, 0.5000, 0.0000])
+    """
+    check_choice("side", side, SIDES)
+    deviation = log_ratio.detach().exp() - 1
+    if side == "both":
+        return deviation.abs()
+    return (-deviation if side == "left" else deviation).clamp_min(0)
+
+
+def _ranked(
+    deviation: torch.Tensor, valid: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Flattened deviations sorted ascending (invalid ones last, as ``inf``), the order, validity."""
+    flat = deviation.flatten()
+    flat_valid = torch.ones_like(flat, dtype=torch.bool) if valid is None else valid.flatten()
+    ranked, order = torch.where(flat_valid, flat, torch.inf).sort(stable=True)
+    return ranked, order, flat_valid[order]
+
+
+@torch.no_grad()
+def quantile_dropout_mask(
+    log_ratio: torch.Tensor,
+    q: float,
+    side: Side = "both",
+    valid: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Keep the share ``q`` of the samples with the smallest ratio deviation.
+
+    With ``d_i`` the :func:`ratio_deviation` of the ``n`` valid samples and ``d_(k)`` the k-th
+    smallest, a sample is kept when ``d_i <= d_(ceil(q * n))``: the ``ceil(q * n)`` least
+    deviating samples and any tied with the last of them. Unlike a fixed ``delta`` it drops the
+    same share of each minibatch whatever the scale of the ratios; one-sided, only samples that
+    deviate on that side (``d_i > 0``) can be dropped. Invalid samples are marked kept here and
+    removed by the loss's validity mask (:func:`apply_on_empty`).
+
+    Args:
+        log_ratio: ``log pi(a|s) - log pi_old(a|s)`` per sample.
+        q: the kept share, in ``(0, 1]`` (``1`` keeps everything).
+        side: which deviations are dropped.
+        valid: the samples the quantile is taken over (``None``: every sample).
+
+    Examples:
+        >>> import torch
+        >>> r = torch.tensor([1.0, 1.1, 0.7, 2.0, 1.05])
+        >>> quantile_dropout_mask(r.log(), q=0.6)  # keeps the 3 deviations 0, 0.05, 0.1
+        tensor([ True,  True, False, False,  True])
+        >>> quantile_dropout_mask(r.log(), q=0.6, side="left")  # only r = 0.7 deviates left
+        tensor([ True,  True, False,  True,  True])
+    """
+    check_fraction("q", q)
+    deviation = ratio_deviation(log_ratio, side)
+    ranked, _, ranked_valid = _ranked(deviation, valid)
+    count = ranked_valid.sum()
+    last_kept = (torch.ceil(q * count).long() - 1).clamp(0, ranked.numel() - 1)
+    threshold = ranked.gather(0, last_kept.reshape(1)).reshape(())
+    return (deviation <= threshold) | (deviation == 0)
+
+
+@torch.no_grad()
+def variance_target_dropout_mask(
+    log_ratio: torch.Tensor,
+    advantage: torch.Tensor,
+    target: float,
+    side: Side = "both",
+    valid: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Drop the fewest, most deviating samples that bring the surrogate's variance to ``target``.
+
+    The paper's variance theorem bounds ``sigma = E[(r A)^2] - E[r A]^2``, the variance of the
+    importance-sampling estimate's terms ``x_i = r_i A_i``. Its estimate over a kept set ``K``
+    is ``v(K) = mean_K(x^2) - mean_K(x)^2`` (the ``surrogate_variance`` diagnostic). With the
+    valid samples ranked by :func:`ratio_deviation`, ascending, this keeps the longest prefix
+    ``K_m`` (the ``m`` least deviating samples) with ``v(K_m) <= target``: the smallest set of
+    drops, largest deviations first, that meets the target. ``v(K_1) = 0``, so at least one
+    sample is kept; ties in the deviation are ranked by position. Computed for every prefix at
+    once from cumulative sums, in ``O(n log n)``. With standardised advantages ``target=1`` asks
+    for no more variance than the on-policy estimate (``r = 1``) has.
+
+    Args:
+        log_ratio: ``log pi(a|s) - log pi_old(a|s)`` per sample.
+        advantage: the advantage the surrogate multiplies, broadcastable to ``log_ratio``.
+        target: the largest accepted variance, > 0.
+        side: which deviations are ranked (one-sided, samples with no deviation on that side
+            rank first, in position order).
+        valid: the samples considered (``None``: every sample); invalid ones are marked kept
+            here and removed by the loss's validity mask.
+
+    Examples:
+        >>> import torch
+        >>> r = torch.tensor([1.0, 1.2, 0.9, 3.0])
+        >>> advantage = torch.tensor([1.0, -1.0, 1.0, 1.0])
+        >>> # ranked x = r A: 1.0, 0.9, -1.2, 3.0; v of the prefixes: 0, 0.0025, 1.03, 2.21
+        >>> variance_target_dropout_mask(r.log(), advantage, target=1.1)
+        tensor([ True,  True,  True, False])
+        >>> variance_target_dropout_mask(r.log(), advantage, target=1.0)
+        tensor([ True, False,  True, False])
+    """
+    check_threshold("target", target)
+    if target is None:
+        raise ValueError("target must be a positive number, got None.")
+    deviation = ratio_deviation(log_ratio, side)
+    surrogate = (log_ratio.detach().exp() * advantage.detach()).expand_as(deviation).flatten()
+    _, order, ranked_valid = _ranked(deviation, valid)
+    x = torch.where(ranked_valid, surrogate[order], 0)
+    count = ranked_valid.cumsum(0).to(x.dtype)
+    mean = x.cumsum(0) / count.clamp_min(1)
+    variance = (x * x).cumsum(0) / count.clamp_min(1) - mean * mean
+    # the prefix ending at rank j: count[j] valid samples; the longest one within the target
+    within = (variance <= target) & ranked_valid
+    ranks = torch.arange(x.numel(), device=x.device)
+    longest = torch.where(within, ranks, -1).max()
+    kept_ranked = (ranks <= longest) | ~ranked_valid
+    return torch.empty_like(kept_ranked).scatter_(0, order, kept_ranked).reshape(deviation.shape)

@@ -1,0 +1,135 @@
+"""Dropout criteria that read the ratio distribution, against the definitions worked by hand."""
+
+import math
+
+import pytest
+import torch
+
+from torchrl_sd.masks import (
+    quantile_dropout_mask,
+    ratio_deviation,
+    ratio_dropout_mask,
+    variance_target_dropout_mask,
+)
+
+SIDES = ("both", "left", "right")
+
+
+def deviation_by_hand(r: float, side: str) -> float:
+    if side == "both":
+        return abs(r - 1)
+    return max(1 - r, 0.0) if side == "left" else max(r - 1, 0.0)
+
+
+def sample(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    log_ratio = 0.4 * torch.randn(n, generator=generator, dtype=torch.float64)
+    advantage = torch.randn(n, generator=generator, dtype=torch.float64)
+    valid = torch.rand(n, generator=generator) > 0.2
+    return log_ratio, advantage, valid
+
+
+@pytest.mark.parametrize("side", SIDES)
+def test_ratio_deviation_is_the_side_s_distance_and_matches_the_fixed_mask(side):
+    log_ratio, _, _ = sample(50, 0)
+    by_hand = [deviation_by_hand(r, side) for r in log_ratio.exp().tolist()]
+    assert ratio_deviation(log_ratio, side).tolist() == pytest.approx(by_hand, abs=1e-12)
+    for delta in (0.05, 0.2, 0.5):
+        assert torch.equal(
+            ratio_dropout_mask(log_ratio, delta, side), ratio_deviation(log_ratio, side) < delta
+        )
+
+
+def quantile_mask_by_hand(log_ratio, q, side, valid):
+    deviations = [deviation_by_hand(r, side) for r in log_ratio.exp().tolist()]
+    in_scope = sorted(d for d, v in zip(deviations, valid.tolist(), strict=True) if v)
+    threshold = in_scope[math.ceil(q * len(in_scope)) - 1]
+    return [d <= threshold or d == 0 for d in deviations]
+
+
+@pytest.mark.parametrize("side", SIDES)
+@pytest.mark.parametrize("q", [0.1, 0.5, 0.9, 1.0])
+@pytest.mark.parametrize("use_valid", [False, True])
+def test_quantile_mask_keeps_the_least_deviating_share(side, q, use_valid):
+    log_ratio, _, valid = sample(64, 1)
+    valid = valid if use_valid else torch.ones(64, dtype=torch.bool)
+    mask = quantile_dropout_mask(log_ratio, q, side, valid if use_valid else None)
+    assert mask.tolist() == quantile_mask_by_hand(log_ratio, q, side, valid)
+    if side == "both":  # continuous deviations: exactly ceil(q * n) valid samples are kept
+        assert int((mask & valid).sum()) == math.ceil(q * int(valid.sum()))
+
+
+def test_quantile_mask_is_scale_free_unlike_a_fixed_delta():
+    """The same share is dropped whether the ratios deviate by 1% or by 50%."""
+    base = torch.linspace(-1, 1, 100, dtype=torch.float64)
+    for scale in (0.01, 0.5):
+        assert int(quantile_dropout_mask(scale * base, 0.8).sum()) == 80
+    assert int(ratio_dropout_mask(0.01 * base, 0.1).sum()) == 100
+
+
+def variance_mask_by_hand(log_ratio, advantage, target, side, valid):
+    ratios, advantages = log_ratio.exp().tolist(), advantage.tolist()
+    ranked = sorted(
+        (i for i in range(len(ratios)) if valid[i]),
+        key=lambda i: (deviation_by_hand(ratios[i], side), i),
+    )
+    best = 1
+    for m in range(1, len(ranked) + 1):
+        x = [ratios[i] * advantages[i] for i in ranked[:m]]
+        mean = sum(x) / m
+        if sum(v * v for v in x) / m - mean * mean <= target:
+            best = m
+    kept = set(ranked[:best])
+    return [i in kept or not valid[i] for i in range(len(ratios))]
+
+
+@pytest.mark.parametrize("side", SIDES)
+@pytest.mark.parametrize("target", [0.5, 1.0, 2.0])
+@pytest.mark.parametrize("use_valid", [False, True])
+def test_variance_target_mask_is_the_longest_prefix_within_the_target(side, target, use_valid):
+    log_ratio, advantage, valid = sample(40, 2)
+    log_ratio = 2.5 * log_ratio  # ratios from about 0.1 to 10: the target binds
+    valid = valid if use_valid else torch.ones(40, dtype=torch.bool)
+    mask = variance_target_dropout_mask(
+        log_ratio, advantage, target, side, valid if use_valid else None
+    )
+    assert mask.tolist() == variance_mask_by_hand(log_ratio, advantage, target, side, valid)
+
+
+def test_variance_target_mask_meets_the_target_and_keeps_all_when_it_can():
+    log_ratio, advantage, _ = sample(200, 3)
+    x = log_ratio.exp() * advantage
+    kept = variance_target_dropout_mask(log_ratio, advantage, target=0.5)
+    assert 0 < int(kept.sum()) < 200
+    assert float(x[kept].var(unbiased=False)) <= 0.5
+    generous = float(x.var(unbiased=False)) + 1
+    assert bool(variance_target_dropout_mask(log_ratio, advantage, target=generous).all())
+
+
+def test_criteria_keep_shape_and_trace_into_one_graph():
+    log_ratio, advantage, valid = sample(24, 4)
+    log_ratio, advantage, valid = (t.reshape(4, 6) for t in (log_ratio, advantage, valid))
+
+    def both(log_ratio, advantage, valid):
+        return (
+            quantile_dropout_mask(log_ratio, 0.75, "right", valid),
+            variance_target_dropout_mask(log_ratio, advantage, 1.0, "both", valid),
+        )
+
+    compiled = torch.compile(both, fullgraph=True, backend="eager")
+    for eager, traced in zip(
+        both(log_ratio, advantage, valid), compiled(log_ratio, advantage, valid), strict=True
+    ):
+        assert eager.shape == (4, 6) and torch.equal(eager, traced)
+
+
+@pytest.mark.parametrize("q", [0.0, 1.5, True, "half"])
+def test_quantile_refuses_a_share_outside_zero_one(q):
+    with pytest.raises(ValueError, match=rf"q must be a number in \(0, 1\], got {q!r}"):
+        quantile_dropout_mask(torch.zeros(3), q)
+
+
+@pytest.mark.parametrize("target", [0.0, -1.0, None, float("inf")])
+def test_variance_target_refuses_a_non_positive_target(target):
+    with pytest.raises(ValueError, match="target must be a positive"):
+        variance_target_dropout_mask(torch.zeros(3), torch.ones(3), target)

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from torchrl_sd.masks import (
+    adapted_threshold,
     quantile_dropout_mask,
     ratio_deviation,
     ratio_dropout_mask,
@@ -133,3 +134,46 @@ def test_quantile_refuses_a_share_outside_zero_one(q):
 def test_variance_target_refuses_a_non_positive_target(target):
     with pytest.raises(ValueError, match="target must be a positive"):
         variance_target_dropout_mask(torch.zeros(3), torch.ones(3), target)
+
+
+@pytest.mark.parametrize("loosen_when_above", [True, False])
+def test_adapted_threshold_follows_the_band_rule(loosen_when_above):
+    target, factor, tolerance = 0.2, 2.0, 1.5
+    for measured in (0.01, 0.1, 0.2, 0.29, 0.31, 5.0, float("nan")):
+        if measured > tolerance * target:
+            expected = 0.4 * factor if loosen_when_above else 0.4 / factor
+        elif measured < target / tolerance:
+            expected = 0.4 / factor if loosen_when_above else 0.4 * factor
+        else:
+            expected = 0.4
+        got = adapted_threshold(
+            torch.tensor(0.4),
+            torch.tensor(measured),
+            target,
+            loosen_when_above=loosen_when_above,
+            factor=factor,
+            tolerance=tolerance,
+        )
+        assert float(got) == pytest.approx(expected), measured
+
+
+def test_adapted_threshold_reaches_a_target_kept_fraction():
+    """Steered by the dropped share, delta settles where about 10% of the ratios deviate."""
+    generator = torch.Generator().manual_seed(5)
+    delta = torch.tensor(1.0)
+    for _ in range(200):
+        log_ratio = 0.2 * torch.randn(512, generator=generator)
+        dropped = 1 - ratio_dropout_mask(log_ratio, float(delta)).float().mean()
+        delta = adapted_threshold(delta, dropped, 0.1, loosen_when_above=True, factor=1.05)
+    kept = ratio_dropout_mask(0.2 * torch.randn(100_000, generator=generator), float(delta))
+    assert 0.1 / 1.5 <= 1 - float(kept.float().mean()) <= 0.1 * 1.5
+
+
+@pytest.mark.parametrize(
+    ("name", "kwargs"), [("factor", {"factor": 1.0}), ("tolerance", {"tolerance": 0.5})]
+)
+def test_adapted_threshold_refuses_bad_steps(name, kwargs):
+    with pytest.raises(ValueError, match=name):
+        adapted_threshold(
+            torch.tensor(1.0), torch.tensor(1.0), 1.0, loosen_when_above=True, **kwargs
+        )

@@ -253,3 +253,51 @@ def variance_target_dropout_mask(
     longest = torch.where(within, ranks, -1).max()
     kept_ranked = (ranks <= longest) | ~ranked_valid
     return torch.empty_like(kept_ranked).scatter_(0, order, kept_ranked).reshape(deviation.shape)
+
+
+@torch.no_grad()
+def adapted_threshold(
+    threshold: torch.Tensor,
+    measured: torch.Tensor,
+    target: float,
+    *,
+    loosen_when_above: bool,
+    factor: float = 1.5,
+    tolerance: float = 1.5,
+) -> torch.Tensor:
+    """The threshold for the next minibatch, steered toward a target like PPO's adaptive KL.
+
+    With ``m`` the measure on this minibatch: when ``m > tolerance * target`` the threshold is
+    multiplied by ``factor`` if ``loosen_when_above`` (a measure that a larger threshold lowers,
+    such as the dropped fraction) and divided by it otherwise (one that a larger threshold
+    raises, such as the surrogate's variance); when ``m < target / tolerance`` the opposite;
+    in between it is unchanged. A non-finite measure leaves it unchanged.
+
+    Args:
+        threshold: the current threshold (a scalar tensor).
+        measured: the measure on the minibatch just masked with ``threshold``.
+        target: where the measure is steered, > 0.
+        loosen_when_above: whether a measure above the target calls for a larger threshold.
+        factor: the multiplicative step, > 1.
+        tolerance: the band ``[target / tolerance, target * tolerance]`` left alone, >= 1.
+
+    Examples:
+        >>> import torch
+        >>> delta = torch.tensor(0.5)
+        >>> adapted_threshold(delta, torch.tensor(0.3), 0.1, loosen_when_above=True)  # drops 30%
+        tensor(0.7500)
+        >>> adapted_threshold(delta, torch.tensor(0.3), 1.0, loosen_when_above=False)
+        tensor(0.7500)
+        >>> adapted_threshold(delta, torch.tensor(1.2), 1.0, loosen_when_above=False)
+        tensor(0.5000)
+    """
+    check_threshold("target", target)
+    if not factor > 1:
+        raise ValueError(f"factor must be greater than 1, got {factor!r}.")
+    if not tolerance >= 1:
+        raise ValueError(f"tolerance must be at least 1, got {tolerance!r}.")
+    above = measured > tolerance * target
+    below = measured < target / tolerance
+    up = above if loosen_when_above else below
+    down = below if loosen_when_above else above
+    return torch.where(up, threshold * factor, torch.where(down, threshold / factor, threshold))

@@ -1,28 +1,35 @@
-"""A lean on-policy collector for :class:`~torchrl_sd.training.envs.SimulatorVectorEnv`.
+"""A TorchRL collector that runs :class:`~torchrl_sd.training.envs.SimulatorVectorEnv` fast.
 
 TorchRL's :class:`~torchrl.collectors.Collector` builds, checks and copies TensorDicts at every
 environment step; on a CPU with one small MLP policy that overhead, not the physics, sets the
-frame rate. :class:`SimulatorCollector` runs the same rollout with plain tensors and builds one
-TensorDict per batch, in the layout TorchRL's collector produces (``[num_envs, T]``, with a
-``"next"`` sub-TensorDict), so the rest of a TorchRL pipeline (GAE, replay buffers, losses) is
-unchanged. Given the same random state it yields the same batches as TorchRL's collector.
+frame rate. :class:`SimulatorCollector` is a :class:`~torchrl.collectors.BaseCollector` that runs
+the same rollout with plain tensors and builds one TensorDict per batch, in the layout TorchRL's
+collector produces (``[num_envs, T]``, with a ``"next"`` sub-TensorDict), so the rest of a
+TorchRL pipeline (GAE, replay buffers, losses, :class:`~torchrl.trainers.Trainer`) is unchanged.
+Given the same random state it yields the same batches as TorchRL's collector; for an env or a
+policy it does not accelerate it runs TorchRL's collector itself.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable, Iterator
-from typing import Any, Protocol
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import (
     AddStateIndependentNormalScale,
+    ProbabilisticTensorDictModule,
     ProbabilisticTensorDictSequential,
     TensorDictModule,
+    TensorDictModuleBase,
 )
+from torchrl.collectors import BaseCollector, Collector
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import IndependentNormal
 
@@ -30,21 +37,23 @@ from torchrl_sd.training.envs.vector_env import SimulatorVectorEnv
 
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
+CollectionPath = Literal["fast", "per_step", "torchrl"]
+
 
 class PolicySampler(Protocol):
-    """Samples actions one step at a time and gives their log-probabilities once per batch.
+    """Samples actions one step at a time and gives the batch's policy entries once per batch.
 
     ``start_batch()``: a batch begins, and the policy's parameters stay as they are until the
-    next call; ``step(observation) -> (action, saved)``: the action and the tensors the
-    log-probability is computed from; ``log_prob(actions, saved)``: the log-probabilities of a
-    batch of steps, from the ``saved`` tensors stacked like the actions.
+    next call; ``step(observation) -> (action, saved)``: the action and what the batch's policy
+    entries are computed from; ``entries(actions, saved)``: the policy's entries of the batch
+    (``"action"`` included), ``[num_envs, T, ...]``, from the per-step actions and ``saved``.
     """
 
     def start_batch(self) -> None: ...
 
-    def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]: ...
+    def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, Any]: ...
 
-    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor: ...
+    def entries(self, actions: list[torch.Tensor], saved: list[Any]) -> TensorDictBase: ...
 
 
 def module_chain(module: torch.nn.Module) -> Callable[[torch.Tensor], Any]:
@@ -87,29 +96,28 @@ def module_chain(module: torch.nn.Module) -> Callable[[torch.Tensor], Any]:
     return chain
 
 
-class _PerStepLogProb:
-    """A sampler whose ``step`` saves the log-probability itself."""
+class _TensorDictPolicy:
+    """Any TensorDict policy reading ``"observation"`` only, called once per step.
+
+    Every entry the policy writes goes into the batch, as TorchRL's collector keeps them.
+    """
+
+    def __init__(self, policy: TensorDictModuleBase) -> None:
+        self.policy = policy
 
     def start_batch(self) -> None:
         """Nothing is kept from one batch to the next."""
 
-    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
-        return saved[0]
-
-
-class _TensorDictSampler(_PerStepLogProb):
-    """Any actor, called through TensorDicts under ``RANDOM`` exploration."""
-
-    def __init__(self, actor: ProbabilisticTensorDictSequential) -> None:
-        self.actor = actor
-
-    def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+    def step(self, observation: torch.Tensor) -> tuple[torch.Tensor, TensorDictBase]:
         with set_exploration_type(ExplorationType.RANDOM):
-            td = self.actor(TensorDict({"observation": observation}, observation.shape[:1]))
-        return td["action"], (td["action_log_prob"],)
+            td = self.policy(TensorDict({"observation": observation}, observation.shape[:1]))
+        return td["action"], td.exclude("observation")
+
+    def entries(self, actions: list[torch.Tensor], saved: list[TensorDictBase]) -> TensorDictBase:
+        return torch.stack(saved, 1)
 
 
-class _DistributionSampler(_PerStepLogProb):
+class _DistributionSampler:
     """The actor's network called directly, then its distribution class."""
 
     def __init__(self, actor: ProbabilisticTensorDictSequential) -> None:
@@ -120,6 +128,9 @@ class _DistributionSampler(_PerStepLogProb):
         self.distribution_class = distribution.distribution_class
         self.kwargs = distribution.distribution_kwargs
 
+    def start_batch(self) -> None:
+        """Nothing is kept from one batch to the next."""
+
     def parameters_of(self, observation: torch.Tensor) -> dict[str, torch.Tensor]:
         outputs = self.network(observation)
         outputs = outputs if isinstance(outputs, tuple) else (outputs,)
@@ -129,6 +140,18 @@ class _DistributionSampler(_PerStepLogProb):
         dist = self.distribution_class(**self.parameters_of(observation), **self.kwargs)
         action = dist.rsample() if dist.has_rsample else dist.sample()
         return action, (dist.log_prob(action),)
+
+    def log_prob(self, action: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """The log-probabilities of ``action`` from the stacked ``saved`` tensors."""
+        return saved[0]
+
+    def entries(self, actions: list[torch.Tensor], saved: list[Any]) -> TensorDictBase:
+        action = torch.stack(actions, 1)
+        columns = tuple(torch.stack(column, 1) for column in zip(*saved, strict=True))
+        return TensorDict(
+            {"action": action, "action_log_prob": self.log_prob(action, columns)},
+            batch_size=action.shape[:2],
+        )
 
 
 class _GaussianSampler(_DistributionSampler):
@@ -175,40 +198,126 @@ class _GaussianSampler(_DistributionSampler):
         return log_prob.sum(-1)
 
 
-def policy_sampler(actor: ProbabilisticTensorDictSequential) -> PolicySampler:
-    """A :class:`PolicySampler` that samples like ``actor`` under ``RANDOM`` exploration.
+def _has_hooks(module: torch.nn.Module) -> bool:
+    return bool(module._forward_hooks or module._forward_pre_hooks)
 
-    For an actor made of one TensorDict module over ``"observation"`` and its distribution, the
-    network is called directly (and a plain ``IndependentNormal`` is sampled without building
-    distribution objects); any other actor is called through TensorDicts.
-    """
-    network, distribution = actor.module[0], actor.module[-1]
-    direct = (
-        len(actor.module) == 2
-        and type(network) is TensorDictModule
+
+def _is_root_key(key: NestedKey) -> bool:
+    return not (isinstance(key, tuple) and key[0] == "next")
+
+
+def _samples_directly(policy: Any) -> bool:
+    """Whether ``policy`` is one network over ``"observation"`` and a plain distribution."""
+    if not isinstance(policy, ProbabilisticTensorDictSequential) or len(policy.module) != 2:
+        return False
+    network, distribution = policy.module
+    if not (
+        type(network) is TensorDictModule
         and list(network.in_keys) == ["observation"]
+        and network.method is None
+        and isinstance(distribution, ProbabilisticTensorDictModule)
+    ):
+        return False
+    try:
+        log_prob_key = distribution.log_prob_key
+    except RuntimeError:  # several log-probabilities: a composite distribution
+        return False
+    return (
+        not any(_has_hooks(m) for m in (policy, network, distribution))
+        and distribution.return_log_prob
+        and distribution.num_samples is None
+        and getattr(distribution, "_generator", None) is None
+        and getattr(distribution, "_generator_key", None) is None
+        and list(distribution.dist_sample_keys) == ["action"]
+        and log_prob_key == "action_log_prob"
     )
-    if not direct:
-        return _TensorDictSampler(actor)
-    kwargs = distribution.distribution_kwargs
-    plain_gaussian = (
-        distribution.distribution_class is IndependentNormal
-        and not kwargs.get("tanh_loc", False)
-        and kwargs.get("event_dim", 1) == 1
-    )
-    return _GaussianSampler(actor) if plain_gaussian else _DistributionSampler(actor)
 
 
-class SimulatorCollector:
-    """Collect ``frames_per_batch`` frames at a time from ``env`` with ``actor``.
+def policy_sampler(policy: Any) -> PolicySampler | None:
+    """The :class:`PolicySampler` of ``policy`` on a :class:`SimulatorVectorEnv`, if there is one.
+
+    * ``"fast"``: a :class:`~tensordict.nn.ProbabilisticTensorDictSequential` (such as
+      :class:`~torchrl.modules.ProbabilisticActor`) of exactly one ``TensorDictModule`` reading
+      ``"observation"`` only and one ``ProbabilisticTensorDictModule`` writing ``"action"`` and
+      ``"action_log_prob"`` (``return_log_prob=True``; no ``num_samples``, generator or
+      composite distribution), none of them with forward hooks (``safe=True`` is one): the
+      network's ``nn.Module`` is called directly (see :func:`module_chain`), and a plain
+      ``IndependentNormal`` is sampled without building distribution objects.
+    * ``"per_step"``: any other TensorDict module reading ``"observation"`` only and writing
+      ``"action"`` (none of its outputs under ``"next"``), called through TensorDicts once per
+      step under ``RANDOM`` exploration.
+    * ``None`` for any other policy (other inputs, such as recurrent states, or no TensorDict
+      module at all): :class:`SimulatorCollector` runs TorchRL's collector.
+    """
+    if _samples_directly(policy):
+        distribution = policy.module[-1]
+        kwargs = distribution.distribution_kwargs
+        plain_gaussian = (
+            distribution.distribution_class is IndependentNormal
+            and not kwargs.get("tanh_loc", False)
+            and kwargs.get("event_dim", 1) == 1
+        )
+        return _GaussianSampler(policy) if plain_gaussian else _DistributionSampler(policy)
+    if (
+        isinstance(policy, TensorDictModuleBase)
+        and list(policy.in_keys) == ["observation"]
+        and "action" in policy.out_keys
+        and all(_is_root_key(key) for key in policy.out_keys)
+    ):
+        return _TensorDictPolicy(policy)
+    return None
+
+
+class SimulatorCollector(BaseCollector):
+    """Collect ``frames_per_batch`` frames at a time from ``env`` with ``policy``.
+
+    A :class:`~torchrl.collectors.BaseCollector`: it iterates over batches, and has
+    :meth:`update_policy_weights_`, :meth:`set_seed`, :meth:`state_dict`,
+    :meth:`load_state_dict` and :meth:`shutdown`, so TorchRL's
+    :class:`~torchrl.trainers.Trainer` and user code take it where they take
+    :class:`~torchrl.collectors.Collector`. What it accelerates, chosen when it is built and
+    readable as :attr:`path`:
+
+    * ``"fast"``: ``env`` is a :class:`~torchrl_sd.training.envs.SimulatorVectorEnv` and
+      ``policy`` is one ``TensorDictModule`` over ``"observation"`` followed by its
+      distribution (the structure :func:`policy_sampler` lists, that of
+      :func:`~torchrl_sd.training.agents.make_agent`'s MuJoCo and DMC actor). The simulators are
+      stepped in NumPy, the network is called directly, and the batch holds ``"action"`` and
+      ``"action_log_prob"`` of the policy's outputs (not the distribution's parameters).
+    * ``"per_step"``: a ``SimulatorVectorEnv`` and any other TensorDict policy reading
+      ``"observation"`` only (the Atari actor): the policy is called through a TensorDict at
+      each step and every entry it writes goes into the batch.
+    * ``"torchrl"``: any other env (a ``GymEnv``, a ``SerialEnv``, a ``TransformedEnv``, a
+      ``SimulatorVectorEnv`` wrapped in transforms) or policy: TorchRL's ``Collector`` runs
+      inside, with ``policy_device`` and ``storing_device`` set to ``device`` and the env left
+      on its own device, and its batches are yielded as they are.
+
+    On the first two paths the batch has TorchRL's layout and, from the same random state, the
+    same values as ``Collector``'s: ``"observation"``, the policy's entries, ``"done"``,
+    ``"terminated"``, ``"truncated"`` and under ``"next"`` the observation, reward, flags and
+    ``"episode_return"``/``"episode_length"``; it leaves out what ``Collector`` adds besides
+    (``("collector", "traj_ids")`` and root copies of the episode statistics). The episodes go
+    on from one batch to the next; the simulators are reset before the first batch (a no-op
+    right after :meth:`~torchrl_sd.training.envs.SimulatorVectorEnv.set_state`, which continues
+    the restored episodes). The policy is used in place, not copied: an optimizer step on it
+    reaches the next batch without :meth:`update_policy_weights_`.
+
+    The state (:meth:`state_dict`) is the frames and batches collected so far and the env's
+    :meth:`~torchrl_sd.training.envs.SimulatorVectorEnv.get_state` (simulators, normalisation
+    statistics, running episodes), so a collector loaded from it yields what the saved one
+    would have yielded next, given the same torch random state (the policy's sampling uses the
+    global generator; it is not part of the state, as for ``Collector``). On the ``"torchrl"``
+    path the state is ``Collector``'s.
 
     Args:
-        env: the batched simulator environment (its state, restored from a checkpoint, is
-            continued: the first reset after :meth:`~SimulatorVectorEnv.set_state` is a no-op).
-        actor: a probabilistic TorchRL actor reading ``"observation"``.
+        env: the environment; a :class:`~torchrl_sd.training.envs.SimulatorVectorEnv` for the
+            fast paths.
+        policy: the policy, a TensorDict module writing ``"action"``; anything
+            :class:`~torchrl.collectors.Collector` takes on the ``"torchrl"`` path.
 
     Keyword Args:
-        frames_per_batch: frames per yielded batch, a multiple of ``env.batch_size[0]``.
+        frames_per_batch: frames per yielded batch; a multiple of ``env.batch_size[0]`` on the
+            fast paths.
         total_frames: stop after this many frames.
         device: where the policy runs and the batch is stored.
 
@@ -217,45 +326,92 @@ class SimulatorCollector:
         >>> from torchrl_sd.training.envs import make_env
         >>> env = make_env("mujoco", "Hopper-v5", seed=0, num_envs=2)
         >>> actor, _ = make_agent(env)
-        >>> batch = next(iter(SimulatorCollector(env, actor, frames_per_batch=8, total_frames=8)))
+        >>> collector = SimulatorCollector(env, actor, frames_per_batch=8, total_frames=16)
+        >>> collector.path
+        'fast'
+        >>> batch = next(iter(collector))
         >>> batch.batch_size, batch["next", "reward"].shape
         (torch.Size([2, 4]), torch.Size([2, 4, 1]))
+        >>> collector.state_dict()["frames"]
+        8
     """
 
     def __init__(
         self,
-        env: SimulatorVectorEnv,
-        actor: ProbabilisticTensorDictSequential,
+        env: EnvBase,
+        policy: Any,
         *,
         frames_per_batch: int,
         total_frames: int,
         device: torch.device | str = "cpu",
     ) -> None:
+        super().__init__()
+        for name, value in (("frames_per_batch", frames_per_batch), ("total_frames", total_frames)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        self.env = env
+        self.policy = policy
+        self.frames_per_batch = self.requested_frames_per_batch = frames_per_batch
+        self.total_frames = total_frames
+        self.device = torch.device(device)
+        self.init_random_frames = 0  # read by TorchRL's Trainer: every frame is the policy's
+        self._frames, self._iter = 0, -1
+        self._observation: torch.Tensor | None = None
+        self._delegate: Collector | None = None
+        self._delegate_batches: Iterator[TensorDictBase] | None = None
+        self.sampler = policy_sampler(policy) if isinstance(env, SimulatorVectorEnv) else None
+        if self.sampler is None:
+            self._delegate = Collector(
+                env,
+                policy,
+                frames_per_batch=frames_per_batch,
+                total_frames=total_frames,
+                policy_device=self.device,
+                storing_device=self.device,
+                env_device=env.device if isinstance(env, EnvBase) else None,
+            )
+            return
         num_envs = env.batch_size[0]
         if frames_per_batch % num_envs:
             raise ValueError(
                 f"frames_per_batch={frames_per_batch} is not a multiple of num_envs={num_envs}."
             )
-        self.env = env
-        self.sampler = policy_sampler(actor)
-        self.frames_per_batch = frames_per_batch
-        self.total_frames = total_frames
-        self.device = torch.device(device)
 
-    def __iter__(self) -> Iterator[TensorDict]:
-        self.env.reset_simulators()
-        observation = self.env.observation()
-        collected = 0
-        while collected < self.total_frames:
-            batch, observation = self._rollout(observation)
-            collected += batch.numel()
+    @property
+    def path(self) -> CollectionPath:
+        """``"fast"``, ``"per_step"`` or ``"torchrl"``: how batches are collected (see above)."""
+        if self._delegate is not None:
+            return "torchrl"
+        return "per_step" if isinstance(self.sampler, _TensorDictPolicy) else "fast"
+
+    def iterator(self) -> Iterator[TensorDictBase]:
+        """Yield batches until ``total_frames`` frames have been collected."""
+        while self._frames < self.total_frames:
+            self._iter += 1
+            if self.pre_collect_hook is not None:
+                self.pre_collect_hook()
+            batch = self._next_batch()
+            self._frames += batch.numel()
+            if self.post_collect_hook is not None:
+                self.post_collect_hook(batch)
             yield batch
+
+    def _next_batch(self) -> TensorDictBase:
+        if self._delegate is not None:
+            if self._delegate_batches is None:
+                self._delegate_batches = iter(self._delegate)
+            return next(self._delegate_batches)
+        if self._observation is None:
+            self.env.reset_simulators()
+            self._observation = self.env.observation()
+        batch, self._observation = self._rollout(self._observation)
+        return batch
 
     @torch.no_grad()
     def _rollout(self, observation: torch.Tensor) -> tuple[TensorDict, torch.Tensor]:
-        env, device = self.env, self.device
+        env, device, sampler = self.env, self.device, self.sampler
         steps = self.frames_per_batch // env.batch_size[0]
-        self.sampler.start_batch()
+        sampler.start_batch()
         observations, next_observations, actions, saved = [], [], [], []
         # per-step NumPy outputs of the simulators, turned into tensors once per batch
         arrays: dict[str, list[np.ndarray]] = {
@@ -270,13 +426,13 @@ class SimulatorCollector:
             )
         }
         for _ in range(steps):
-            action, saved_for_log_prob = self.sampler.step(observation.to(device))
+            action, saved_by_policy = sampler.step(observation.to(device))
             reward, done, terminated, truncated = env.step_simulators(env.actions_to_numpy(action))
             next_observation = env.observation()
             episode_return, episode_length = env.episode_statistics()
             observations.append(observation)
             actions.append(action)
-            saved.append(saved_for_log_prob)
+            saved.append(saved_by_policy)
             next_observations.append(next_observation)
             arrays["reward"].append(reward)
             arrays["done"].append(done)
@@ -293,27 +449,24 @@ class SimulatorCollector:
         stacked = {
             key: torch.from_numpy(np.stack(values, 1)).to(device) for key, values in arrays.items()
         }
-        stacked["observation"] = torch.stack(observations, 1).to(device)
-        stacked["next_observation"] = torch.stack(next_observations, 1).to(device)
-        stacked["action"] = torch.stack(actions, 1)
-        stacked["action_log_prob"] = self.sampler.log_prob(
-            stacked["action"], tuple(torch.stack(column, 1) for column in zip(*saved, strict=True))
-        )
         n = env.batch_size[0]
 
         def flag(key: str) -> torch.Tensor:
             return stacked[key].view(n, steps, 1)
 
         batch = TensorDict(
+            {"observation": torch.stack(observations, 1).to(device)},
+            batch_size=[n, steps],
+            device=device,
+        )
+        batch.update(sampler.entries(actions, saved))
+        batch.update(
             {
-                "observation": stacked["observation"],
-                "action": stacked["action"],
-                "action_log_prob": stacked["action_log_prob"],
                 "done": torch.zeros_like(flag("done")),
                 "terminated": torch.zeros_like(flag("terminated")),
                 "truncated": torch.zeros_like(flag("truncated")),
                 "next": {
-                    "observation": stacked["next_observation"],
+                    "observation": torch.stack(next_observations, 1).to(device),
                     "reward": flag("reward"),
                     "done": flag("done"),
                     "terminated": flag("terminated"),
@@ -321,11 +474,87 @@ class SimulatorCollector:
                     "episode_return": flag("episode_return"),
                     "episode_length": flag("episode_length"),
                 },
-            },
-            batch_size=[n, steps],
-            device=device,
+            }
         )
         return batch, observation
 
-    def shutdown(self) -> None:
-        """Nothing to release; present for parity with TorchRL's collectors."""
+    def _maybe_fallback_update(
+        self, policy_or_weights: Any = None, *, model_id: str | None = None
+    ) -> None:
+        """Copy the given weights into the policy in place; without any, nothing to do.
+
+        ``BaseCollector.update_policy_weights_`` lands here when no weight-sync scheme is set.
+        """
+        if model_id not in (None, "policy"):
+            raise KeyError(
+                f"SimulatorCollector has one model, 'policy'; got model_id={model_id!r}."
+            )
+        if self._delegate is not None:
+            self._delegate.update_policy_weights_(policy_or_weights)
+            return
+        if policy_or_weights is None or policy_or_weights is self.policy:
+            return  # the policy is used in place: it already has its weights
+        if isinstance(policy_or_weights, torch.nn.Module):
+            policy_or_weights = TensorDict.from_module(policy_or_weights)
+        if isinstance(policy_or_weights, TensorDictBase):
+            # in place: the fast samplers hold references to the parameters
+            TensorDict.from_module(self.policy).data.update_(policy_or_weights.data)
+        elif isinstance(policy_or_weights, Mapping):
+            self.policy.load_state_dict(policy_or_weights)
+        else:
+            raise TypeError(
+                "update_policy_weights_ takes a module, a TensorDict of weights or a state_dict, "
+                f"got {type(policy_or_weights).__name__}."
+            )
+
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        """``env.set_seed(seed, static_seed)``, as TorchRL's collector does.
+
+        A :class:`~torchrl_sd.training.envs.SimulatorVectorEnv` seeds its simulators when it is
+        made (:func:`~torchrl_sd.training.envs.make_env`'s ``seed``): this does not reseed them.
+        """
+        if self._delegate is not None:
+            return self._delegate.set_seed(seed, static_seed=static_seed)
+        return self.env.set_seed(seed, static_seed=static_seed)
+
+    def state_dict(self) -> OrderedDict:
+        """``frames`` and ``iter`` collected so far, and the env's state (see above)."""
+        if self._delegate is not None:
+            inner = self._delegate.state_dict()
+            return OrderedDict(collector_state_dict=inner, frames=self._frames, iter=self._iter)
+        return OrderedDict(
+            env_state_dict=self.env.get_state(), frames=self._frames, iter=self._iter
+        )
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`: the next batch is the one the saved collector was at."""
+        expected = "collector_state_dict" if self._delegate is not None else "env_state_dict"
+        missing = [key for key in (expected, "frames", "iter") if key not in state_dict]
+        if missing:
+            raise KeyError(
+                f"state_dict lacks {missing} (a {self.path!r}-path SimulatorCollector's state "
+                f"has {expected!r}, 'frames' and 'iter'), got keys {list(state_dict)}."
+            )
+        if self._delegate is not None:
+            self._delegate.load_state_dict(state_dict[expected])
+        else:
+            self.env.set_state(state_dict[expected])
+            self._observation = None  # the next reset is a no-op: the restored episodes go on
+        self._frames, self._iter = state_dict["frames"], state_dict["iter"]
+
+    def shutdown(
+        self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True
+    ) -> None:
+        """Close the env (unless ``close_env=False``), as TorchRL's collector does."""
+        if self._delegate is not None:
+            self._delegate.shutdown(
+                timeout=timeout, close_env=close_env, raise_on_error=raise_on_error
+            )
+        elif close_env and not self.env.is_closed:
+            self.env.close()
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(path={self.path!r}, env={type(self.env).__name__}, "
+            f"frames_per_batch={self.frames_per_batch}, total_frames={self.total_frames})"
+        )

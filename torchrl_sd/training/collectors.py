@@ -550,8 +550,8 @@ class SimulatorCollector(BaseCollector):
             self._delegate.shutdown(
                 timeout=timeout, close_env=close_env, raise_on_error=raise_on_error
             )
-        elif close_env and not self.env.is_closed:
-            self.env.close()
+        elif close_env:
+            self.env.close(raise_if_closed=False)
 
     def __repr__(self) -> str:
         return (

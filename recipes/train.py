@@ -6,7 +6,8 @@
 
 One iteration, top to bottom in ``train``: collect N frames with the current policy (lines 3-6),
 GAE advantages (line 7), K epochs of L-sample minibatches with the dropout mask computed on each
-minibatch by the loss (lines 8-12; ESPO stops early, TRPO takes one natural-gradient step), then
+minibatch by the loss, or by the replay buffer's transform with ``dropout_mask=buffer`` (lines
+8-12; ESPO stops early, TRPO takes one natural-gradient step), then
 log, check for non-finite values and checkpoint. Everything reusable lives in ``torchrl_sd``.
 """
 
@@ -35,7 +36,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from torchrl_sd import EarlyStopOnRatioDeviation
+from torchrl_sd import EarlyStopOnRatioDeviation, SampleDropoutTransform
 from torchrl_sd.optim import MinibatchStep
 from torchrl_sd.training.agents import make_agent
 from torchrl_sd.training.builders import make_advantage, make_loss, minibatch_keys
@@ -124,11 +125,14 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         if algo.early_stop_delta is not None
         else None
     )
-    # a plain ReplayBuffer: TensorDictReplayBuffer's priority bookkeeping ("index") is not needed
+    # a plain ReplayBuffer: TensorDictReplayBuffer's priority bookkeeping ("index") is not needed.
+    # dropout_mask=buffer: its transform writes the mask as each minibatch is sampled, with the
+    # parameters before the step on it, as the loss would; the loss then uses that mask
     buffer = ReplayBuffer(
         storage=LazyTensorStorage(algo.frames_per_batch, device=device),
         sampler=SamplerWithoutReplacement(),
         batch_size=algo.minibatch_size,
+        transform=SampleDropoutTransform(loss) if cfg.dropout_mask == "buffer" else None,
     )
     stored_keys = minibatch_keys(loss)  # what the minibatch steps read: cheaper samples
     # read once, not per minibatch: an OmegaConf lookup costs about 20 us

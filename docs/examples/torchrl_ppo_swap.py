@@ -11,6 +11,7 @@ Run it with the defaults for a smoke test (2048 frames, a few seconds on a CPU):
     python docs/examples/torchrl_ppo_swap.py
     python docs/examples/torchrl_ppo_swap.py --loss ppo          # TorchRL's ClipPPOLoss
     python docs/examples/torchrl_ppo_swap.py --env Pendulum-v1   # no MuJoCo needed
+    python docs/examples/torchrl_ppo_swap.py --mask-in-buffer    # the mask from the buffer
 
 and with ``--total-frames 1000000`` for a real run.
 """
@@ -37,7 +38,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from torchrl_sd import SDClipPPOLoss
+from torchrl_sd import SampleDropoutTransform, SDClipPPOLoss
 
 
 def make_env(env_name: str) -> TransformedEnv:
@@ -86,7 +87,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--mini-batch-size", type=int, default=256)
     parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--mask-in-buffer",
+        action="store_true",
+        help="compute the SD-PPO mask in the replay buffer's transform, not in the loss",
+    )
     args = parser.parse_args(argv)
+    if args.mask_in_buffer and args.loss != "sd-ppo":
+        parser.error(f"--mask-in-buffer needs --loss sd-ppo, got --loss {args.loss}")
 
     torch.manual_seed(args.seed)
     env = make_env(args.env)
@@ -99,11 +107,6 @@ def main(argv: list[str] | None = None) -> None:
         frames_per_batch=args.frames_per_batch,
         total_frames=args.total_frames,
         auto_register_policy_transforms=False,  # a feed-forward policy needs no env transform
-    )
-    buffer = ReplayBuffer(
-        storage=LazyTensorStorage(args.frames_per_batch),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=args.mini_batch_size,
     )
     advantage_module = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False)
 
@@ -120,6 +123,14 @@ def main(argv: list[str] | None = None) -> None:
         loss_module = ClipPPOLoss(**common)
     else:
         loss_module = SDClipPPOLoss(**common, delta=args.delta)  # <-- the swap
+
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(args.frames_per_batch),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=args.mini_batch_size,
+        # optional: the mask written as each minibatch is sampled; the loss uses it as it is
+        transform=SampleDropoutTransform(loss_module) if args.mask_in_buffer else None,
+    )
 
     optim = torch.optim.Adam(loss_module.parameters(), lr=3e-4, eps=1e-5)
     num_iterations = max(args.total_frames // args.frames_per_batch, 1)

@@ -20,6 +20,7 @@ LOSS_FAMILIES: tuple[str, ...] = ("ppo", "espo", "trpo")
 DEVICES: tuple[str, ...] = ("cpu", "cuda", "auto")
 LOGGERS: tuple[str, ...] = ("csv", "wandb", "tensorboard")
 COLLECTORS: tuple[str, ...] = ("fast", "torchrl")
+DROPOUT_MASKS: tuple[str, ...] = ("loss", "buffer")
 
 
 class ConfigError(ValueError):
@@ -141,6 +142,20 @@ def validate_config(cfg: Any) -> None:
         )
     if cfg.collector not in COLLECTORS:
         raise ConfigError(f"collector must be one of {COLLECTORS}, got {cfg.collector!r}.")
+    if cfg.dropout_mask not in DROPOUT_MASKS:
+        raise ConfigError(f"dropout_mask must be one of {DROPOUT_MASKS}, got {cfg.dropout_mask!r}.")
+    if cfg.dropout_mask == "buffer":
+        if algo.family == "trpo":
+            # its mask is the trial step's on the whole batch; the buffer only feeds the critic
+            raise ConfigError(
+                f"dropout_mask='buffer' is for PPO and ESPO; algo {algo.name!r} (TRPO) computes "
+                "its mask on the whole batch in update_actor."
+            )
+        if dropout.delta is None:
+            raise ConfigError(
+                f"dropout_mask='buffer' needs sample dropout; algo {algo.name!r} has "
+                "algo.dropout.delta=null."
+            )
     if cfg.logger.backend not in LOGGERS:
         raise ConfigError(f"logger.backend must be one of {LOGGERS}, got {cfg.logger.backend!r}.")
     if cfg.logger.backend == "tensorboard" and importlib.util.find_spec("tensorboard") is None:

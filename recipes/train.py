@@ -31,15 +31,19 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from torchrl_sd import EarlyStopOnRatioDeviation, SampleDropoutTransform
+from torchrl_sd import EarlyStopOnRatioDeviation
 from torchrl_sd.optim import MinibatchStep
 from torchrl_sd.training.agents import make_agent
-from torchrl_sd.training.builders import make_advantage, make_loss, minibatch_keys
+from torchrl_sd.training.builders import (
+    make_advantage,
+    make_loss,
+    make_replay_buffer,
+    minibatch_keys,
+)
 from torchrl_sd.training.collectors import SimulatorCollector
 from torchrl_sd.training.envs import make_env
 from torchrl_sd.training.run_files import (
@@ -125,15 +129,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         if algo.early_stop_delta is not None
         else None
     )
-    # a plain ReplayBuffer: TensorDictReplayBuffer's priority bookkeeping ("index") is not needed.
-    # dropout_mask=buffer: its transform writes the mask as each minibatch is sampled, with the
-    # parameters before the step on it, as the loss would; the loss then uses that mask
-    buffer = ReplayBuffer(
-        storage=LazyTensorStorage(algo.frames_per_batch, device=device),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=algo.minibatch_size,
-        transform=SampleDropoutTransform(loss) if cfg.dropout_mask == "buffer" else None,
-    )
+    # dropout_mask=buffer: the buffer's transform writes the mask as each minibatch is sampled
+    buffer = make_replay_buffer(algo, loss, dropout_mask=cfg.dropout_mask, device=device)
     stored_keys = minibatch_keys(loss)  # what the minibatch steps read: cheaper samples
     # read once, not per minibatch: an OmegaConf lookup costs about 20 us
     minibatches_per_epoch = algo.frames_per_batch // algo.minibatch_size

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
 from tensordict import NestedKey
 from tensordict.nn import TensorDictModule
+from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
 from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import LossModule
 from torchrl.objectives.value import GAE
@@ -19,6 +21,7 @@ from torchrl.objectives.value import GAE
 from torchrl_sd.objectives.espo import SDESPOLoss
 from torchrl_sd.objectives.ppo import SDClipPPOLoss
 from torchrl_sd.objectives.trpo import SDTRPOLoss
+from torchrl_sd.transforms import SampleDropoutTransform
 
 
 def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) -> LossModule:
@@ -91,3 +94,35 @@ def minibatch_keys(loss: LossModule) -> list[NestedKey]:
         keys.sample_dropout_mask,
     ]
     return list(dict.fromkeys(wanted))
+
+
+def make_replay_buffer(
+    algo: Any, loss: LossModule, *, dropout_mask: str = "loss", device: torch.device | str = "cpu"
+) -> ReplayBuffer:
+    """The buffer of one batch, sampled in ``algo.minibatch_size`` minibatches without replacement.
+
+    A plain :class:`~torchrl.data.ReplayBuffer`: ``TensorDictReplayBuffer``'s priority
+    bookkeeping (``"index"``) is not needed. With ``dropout_mask="buffer"`` its transform, a
+    :class:`~torchrl_sd.SampleDropoutTransform` of ``loss``, writes the dropout mask as each
+    minibatch is sampled, with the parameters before the step on it, as the loss would; the
+    loss then uses that mask. With ``"loss"`` the loss computes it.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> from torchrl_sd.training.agents import make_agent
+        >>> from torchrl_sd.training.envs import make_env
+        >>> env = make_env("mujoco", "Hopper-v5", seed=0)
+        >>> actor, critic = make_agent(env)
+        >>> loss = SDClipPPOLoss(actor, critic, delta=1.0)
+        >>> algo = SimpleNamespace(frames_per_batch=2048, minibatch_size=512)
+        >>> make_replay_buffer(algo, loss, dropout_mask="buffer").batch_size
+        512
+    """
+    if dropout_mask not in ("loss", "buffer"):
+        raise ValueError(f"dropout_mask must be 'loss' or 'buffer', got {dropout_mask!r}.")
+    return ReplayBuffer(
+        storage=LazyTensorStorage(algo.frames_per_batch, device=device),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=algo.minibatch_size,
+        transform=SampleDropoutTransform(loss) if dropout_mask == "buffer" else None,
+    )

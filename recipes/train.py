@@ -6,7 +6,8 @@
 
 One iteration, top to bottom in ``train``: collect N frames with the current policy (lines 3-6),
 GAE advantages (line 7), K epochs of L-sample minibatches with the dropout mask computed on each
-minibatch by the loss (lines 8-12; ESPO stops early, TRPO takes one natural-gradient step), then
+minibatch by the loss, or by the replay buffer's transform with ``dropout_mask=buffer`` (lines
+8-12; ESPO stops early, TRPO takes one natural-gradient step), then
 log, check for non-finite values and checkpoint. Everything reusable lives in ``torchrl_sd``.
 """
 
@@ -30,7 +31,6 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
@@ -38,7 +38,12 @@ from tqdm import tqdm
 from torchrl_sd import EarlyStopOnRatioDeviation
 from torchrl_sd.optim import MinibatchStep
 from torchrl_sd.training.agents import make_agent
-from torchrl_sd.training.builders import make_advantage, make_loss, minibatch_keys
+from torchrl_sd.training.builders import (
+    make_advantage,
+    make_loss,
+    make_replay_buffer,
+    minibatch_keys,
+)
 from torchrl_sd.training.collectors import SimulatorCollector
 from torchrl_sd.training.envs import make_env
 from torchrl_sd.training.run_files import (
@@ -124,12 +129,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         if algo.early_stop_delta is not None
         else None
     )
-    # a plain ReplayBuffer: TensorDictReplayBuffer's priority bookkeeping ("index") is not needed
-    buffer = ReplayBuffer(
-        storage=LazyTensorStorage(algo.frames_per_batch, device=device),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=algo.minibatch_size,
-    )
+    # dropout_mask=buffer: the buffer's transform writes the mask as each minibatch is sampled
+    buffer = make_replay_buffer(algo, loss, dropout_mask=cfg.dropout_mask, device=device)
     stored_keys = minibatch_keys(loss)  # what the minibatch steps read: cheaper samples
     # read once, not per minibatch: an OmegaConf lookup costs about 20 us
     minibatches_per_epoch = algo.frames_per_batch // algo.minibatch_size

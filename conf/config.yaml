@@ -25,6 +25,10 @@ checkpoint:
 resume: true            # a run directory with a checkpoint continues from it
 
 hydra:
+  callbacks:
+    # a SLURM sweep on a cluster without job accounting polls squeue, not sacct (torchrl_sd/slurm.py)
+    slurm_accounting:
+      _target_: torchrl_sd.slurm.SlurmAccountingCallback
   job:
     chdir: false
     config:

@@ -107,6 +107,9 @@ export SLURM_CONF="$dir/slurm.conf"
 
 # -- 3. the daemons -----------------------------------------------------------------------------
 say "directory $dir"
+# on any failure from here on, stop what was started
+here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+trap 'status=$?; [ "$status" -eq 0 ] || "$here/slurm_down.sh" "$dir" >&2' EXIT
 munged --force --socket="$dir/munge.socket" --key-file="$dir/munge.key" \
     --pid-file="$dir/munged.pid" --log-file="$dir/log/munged.log" --seed-file="$dir/munged.seed" \
     2>>"$dir/log/munged.log" || { say "munged did not start:"; tail -n 5 "$dir/log/munged.log" >&2; exit 1; }

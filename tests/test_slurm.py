@@ -224,11 +224,11 @@ def test_requeued_job_resumes_and_ends_like_an_uninterrupted_run(tmp_path: Path)
 
 
 def test_job_past_its_time_limit_is_requeued_and_completes(tmp_path: Path) -> None:
-    # timeout_min=1 is SLURM's smallest limit. With signal_delay_s=30, SLURM signals the job at
-    # its first time-limit check (every 30 s) once 30 s of it have run: 30 to 60 s into each
-    # start, time enough for submitit's handler to be in place. The run takes about a minute
-    # (60 iterations of 2048 frames), more than the first start's share, so it times out at
-    # least once.
+    # timeout_min=1 is SLURM's smallest limit. SLURM sends the signal at its time-limit check
+    # (every 30 s) once less than signal_delay_s + 30 s remain: with signal_delay_s=1, 29 to
+    # 59 s into each start, when submitit's handler is in place (at 30, a start was signalled
+    # 16 s in and killed by it). The run takes about a minute (60 iterations of 2048 frames),
+    # more than the first start's share, so it times out at least once.
     run = (
         "env=hopper",
         "algo=sd_ppo",
@@ -236,7 +236,7 @@ def test_job_past_its_time_limit_is_requeued_and_completes(tmp_path: Path) -> No
         "algo.epochs=2",
         *tiny(122880),
     )
-    limits = ("hydra.launcher.timeout_min=1", "hydra.launcher.signal_delay_s=30")
+    limits = ("hydra.launcher.timeout_min=1", "hydra.launcher.signal_delay_s=1")
     on_slurm, local = tmp_path / "slurm", tmp_path / "local"
     on_slurm.mkdir()
     local.mkdir()

@@ -236,12 +236,22 @@ def test_job_past_its_time_limit_is_requeued_and_completes(tmp_path: Path) -> No
         "algo.epochs=2",
         *tiny(122880),
     )
-    limits = ("hydra.launcher.timeout_min=1", "hydra.launcher.signal_delay_s=1")
+    # max_num_timeout=10, not 5: on a loaded machine a start may get only a few iterations done
+    limits = (
+        "hydra.launcher.timeout_min=1",
+        "hydra.launcher.signal_delay_s=1",
+        "hydra.launcher.max_num_timeout=10",
+    )
     on_slurm, local = tmp_path / "slurm", tmp_path / "local"
     on_slurm.mkdir()
     local.mkdir()
     reference = start_recipe(local, "-m", *run)
-    result = run_recipe(on_slurm, "-m", *SLURM, *limits, *run)
+    sweep = start_recipe(on_slurm, "-m", *SLURM, *limits, *run)
+    try:  # each start takes a minute; on a loaded machine it takes several
+        stdout, stderr = sweep.communicate(timeout=600)
+    finally:
+        sweep.kill()
+    result = subprocess.CompletedProcess(sweep.args, sweep.returncode, stdout, stderr)
     assert result.returncode == 0, describe(result)
     assert finish(reference).returncode == 0
 

@@ -27,9 +27,9 @@ resume: true            # a run directory with a checkpoint continues from it
 
 hydra:
   callbacks:
-    # a SLURM sweep on a cluster without job accounting polls squeue, not sacct (torchrl_sd/slurm.py)
+    # a SLURM sweep on a cluster without job accounting polls squeue, not sacct (torchrl_sd/training/slurm.py)
     slurm_accounting:
-      _target_: torchrl_sd.slurm.SlurmAccountingCallback
+      _target_: torchrl_sd.training.slurm.SlurmAccountingCallback
   job:
     chdir: false
     config:

@@ -304,11 +304,11 @@ def test_bad_config_job_fails_alone_and_the_sweep_says_so(tmp_path: Path) -> Non
     assert errors[good] == [], logs[good][-3000:]
 
 
-# -- without accounting, job states come from squeue (torchrl_sd.slurm) ---------------------------
+# -- without accounting, job states come from squeue (torchrl_sd.training.slurm) --------------
 
 
 def test_squeue_watcher_follows_a_job_to_its_end(tmp_path: Path) -> None:
-    from torchrl_sd.slurm import UNLISTED, make_squeue_watcher, sacct_problem
+    from torchrl_sd.training.slurm import UNLISTED, make_squeue_watcher, sacct_problem
 
     assert "accounting storage is disabled" in sacct_problem()
     submitted = subprocess.run(

@@ -98,6 +98,74 @@ def masked_standardize(
     return (x - mean) / std.clamp_min(eps)
 
 
+def masked_surrogate_terms(
+    log_ratio: torch.Tensor,
+    advantage: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    clip_bounds: tuple[torch.Tensor | float, torch.Tensor | float] | None = None,
+    log_is_weight: torch.Tensor | None = None,
+) -> torch.Tensor:
+    r"""Per-sample terms of the sample-dropout surrogate, to be averaged over the kept samples.
+
+    With the log-ratio :math:`\ell_i`, the dropout indicator :math:`m_i` and the advantage
+    :math:`A_i`, the log-ratio of a dropped sample is selected to 0 *before* the exponential,
+
+    .. math::
+
+        \tilde\ell_i = m_i \ell_i, \qquad \tilde r_i = e^{\tilde\ell_i}, \qquad
+        s_i = m_i \, w_i \tilde r_i A_i \quad \text{or, with } \texttt{clip\_bounds}, \quad
+        s_i = m_i \min\bigl(w_i \tilde r_i A_i,\
+              w_i \, e^{\operatorname{clip}(\tilde\ell_i, \ell_{lo}, \ell_{hi})} A_i\bigr)
+
+    where :math:`w_i = e^{\text{log\_is\_weight}_i}` (1 when it is ``None``) is TorchRL's
+    gradient-free behaviour-to-proximal weight. The loss is
+    :math:`-\sum_i s_i / \max(\sum_i m_i, 1)` (SD-PPO with ``clip_bounds``, SD-ESPO and
+    SD-TRPO without). Selecting rather than multiplying keeps a dropped sample whose ratio
+    overflows (the very samples dropout removes) out of the forward *and* the backward pass:
+    ``inf * 0`` would be NaN.
+
+    Args:
+        log_ratio: :math:`\ell_i = \log\pi_\theta(a_i|s_i) - \log\pi_{old}(a_i|s_i)`.
+        advantage: :math:`A_i`, the shape of ``log_ratio``.
+        mask: :math:`m_i`, boolean, the shape of ``log_ratio``; ``None`` keeps every sample.
+        clip_bounds: ``(log(1 - eps), log(1 + eps))``, bounds on the log-ratio (PPO's clip);
+            ``None`` for the unclipped surrogate.
+        log_is_weight: the log of :math:`w_i`, the shape of ``log_ratio``, or ``None``.
+
+    Returns:
+        :math:`s_i`, the shape of ``log_ratio``: exactly 0 where ``mask`` is False.
+
+    Examples:
+        >>> import math, torch
+        >>> log_ratio = torch.tensor([0.0, math.log(1.5), 800.0])  # r = 1, 1.5, inf
+        >>> advantage = torch.tensor([1.0, 2.0, 1.0])
+        >>> kept = torch.tensor([True, True, False])
+        >>> masked_surrogate_terms(log_ratio, advantage, kept)
+        tensor([1., 3., 0.])
+        >>> bounds = (math.log(0.8), math.log(1.2))
+        >>> masked_surrogate_terms(log_ratio, advantage, kept, clip_bounds=bounds)
+        tensor([1.0000, 2.4000, 0.0000])
+    """
+    for name, value in (("advantage", advantage), ("mask", mask), ("log_is_weight", log_is_weight)):
+        if value is not None and value.shape != log_ratio.shape:
+            raise ValueError(
+                f"{name} must have the shape of log_ratio {tuple(log_ratio.shape)}, "
+                f"got {tuple(value.shape)}."
+            )
+    if mask is not None:
+        log_ratio = torch.where(mask, log_ratio, 0)
+        advantage = torch.where(mask, advantage, 0)
+    behaviour_log_ratio = log_ratio if log_is_weight is None else log_ratio + log_is_weight
+    terms = behaviour_log_ratio.exp() * advantage
+    if clip_bounds is None:
+        return terms
+    clipped_log_ratio = log_ratio.clamp(*clip_bounds)
+    if log_is_weight is not None:
+        clipped_log_ratio = clipped_log_ratio + log_is_weight
+    return torch.minimum(terms, clipped_log_ratio.exp() * advantage)
+
+
 def effective_sample_size(
     log_weight: torch.Tensor, mask: torch.Tensor | None = None
 ) -> torch.Tensor:

@@ -1,21 +1,23 @@
-"""What the three sample-dropout losses share: the mask, the masked reductions, the diagnostics.
+"""What the three sample-dropout losses share: the mask, its hooks into TorchRL's forward, the diagnostics.
 
-The forward pass here is TorchRL's PPO forward with the dropout mask threaded through it (see
-docs/theory.md). It composes the parent loss's own building blocks (``_log_weight``,
-``loss_critic``, ``_get_entropy``, ``_reduce_loss``, the value estimator) and differs from it only
-in what the paper changes: which samples the objective, the critic loss and the advantage
-statistics are taken over.
+The forward pass is TorchRL's own (``ClipPPOLoss.forward`` or ``PPOLoss.forward``). The mixin
+computes the dropout mask first, hands it to that forward through the input tensordict and
+overrides the few hooks the forward calls where the paper differs from PPO: the advantage
+statistics, the log-ratio of dropped samples, and which samples each loss term is averaged over
+(see "The forward pass" in docs/theory.md).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase, is_tensor_collection
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
-from torchrl.objectives.ppo import _check_advantage_broadcast
-from torchrl.objectives.utils import _sum_td_features
+from tensordict.utils import NestedKey
+from torchrl.objectives import PPOLoss
+from torchrl.objectives.ppo import _broadcast_advantage_to_log_weight
 
 from torchrl_sd.masks import (
     ON_EMPTY,
@@ -27,8 +29,13 @@ from torchrl_sd.masks import (
     check_threshold,
     ratio_dropout_mask,
 )
-from torchrl_sd.stats import dropout_diagnostics, masked_mean, masked_standardize
+from torchrl_sd.stats import (
+    dropout_diagnostics,
+    masked_standardize,
+    masked_surrogate_terms,
+)
 
+#: The diagnostics of sample dropout, always this package's (docs/theory.md, "Diagnostics").
 DIAGNOSTIC_KEYS: tuple[str, ...] = (
     "kept_fraction",
     "surrogate_variance",
@@ -36,20 +43,46 @@ DIAGNOSTIC_KEYS: tuple[str, ...] = (
     "ratio_min",
     "ratio_mean_bias",
     "ratio_deviation",
+)
+#: Statistics TorchRL's losses report too: TorchRL's values without dropout, ours with it.
+SHARED_STATISTIC_KEYS: tuple[str, ...] = (
     "kl_approx",
     "ESS",
+    "clip_fraction",
+    "max_ratio",
+    "mean_ratio",
 )
+# Where the forward hands the kept samples to TorchRL's forward, in its private copy of the
+# input. Not the user-facing ``sample_dropout_mask`` key: the hooks below must act only inside
+# the forward, not on a mask the input carries (``SDTRPOLoss.update_actor`` reads that one).
+_KEPT = "_sample_dropout_kept"
+
+
+@dataclass
+class SampleDropoutKeys(PPOLoss._AcceptedKeys):
+    """The keys of :class:`~torchrl.objectives.PPOLoss` (and its subclasses), plus the mask.
+
+    Attributes:
+        sample_dropout_mask (NestedKey): where a precomputed dropout mask is read from
+            (written by :class:`~torchrl_sd.SampleDropoutTransform`, for example). Defaults to
+            ``"sample_dropout_mask"``.
+    """
+
+    sample_dropout_mask: NestedKey = "sample_dropout_mask"
 
 
 class SampleDropoutLossMixin:
     """Sample dropout for a TorchRL PPO-family loss; mixed in before the TorchRL parent class.
 
-    Subclasses set :attr:`threshold_name` (``"delta"`` or ``"rho"``), implement
-    :meth:`_computed_dropout_mask` and, when the surrogate is not ``r * A``, :meth:`_surrogate`.
+    Subclasses set :attr:`threshold_name` (``"delta"`` or ``"rho"``) and implement
+    :meth:`_computed_dropout_mask`, the one place where a dropout criterion is defined.
     """
 
     threshold_name: str = "delta"
-    surrogate_diagnostic_keys: tuple[str, ...] = ()
+    # one definition for the three losses; TorchRL builds ``tensor_keys`` from ``_AcceptedKeys``
+    _AcceptedKeys = SampleDropoutKeys
+    default_keys = SampleDropoutKeys
+    tensor_keys: SampleDropoutKeys
 
     def _init_sample_dropout(
         self, threshold: float | None, critic_dropout: bool, on_empty: OnEmpty
@@ -68,16 +101,12 @@ class SampleDropoutLossMixin:
 
     @property
     def out_keys(self) -> list[str]:
-        """The entries of the output: the losses, then the diagnostics."""
+        """TorchRL's output entries, then the statistics and diagnostics of sample dropout."""
         if self._out_keys is None:
-            keys = ["loss_objective"]
-            if self.entropy_bonus:
-                keys.extend(["entropy", "loss_entropy"])
-            if self._has_critic:
+            keys = list(super().out_keys)
+            if self._has_critic and "loss_critic" not in keys:
                 keys.append("loss_critic")
-            if self.clip_value:
-                keys.append("value_clip_fraction")
-            keys.extend(self.surrogate_diagnostic_keys)
+            keys.extend(key for key in ("kl_approx", "ESS") if key not in keys)
             keys.extend(DIAGNOSTIC_KEYS)
             self._out_keys = keys
         return self._out_keys
@@ -99,7 +128,10 @@ class SampleDropoutLossMixin:
         return valid
 
     def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor | None:
-        """The dropout indicator of this loss from the log-ratio, or ``None`` (keep every sample)."""
+        """The dropout indicator of this loss from the log-ratio, or ``None`` (keep every sample).
+
+        The one place where a loss defines its dropout criterion; it runs without gradient.
+        """
         raise NotImplementedError
 
     def _kept_mask(
@@ -146,18 +178,6 @@ class SampleDropoutLossMixin:
                         f"(set it with loss.set_keys({name}=...))."
                     )
 
-    def _sanitize_value_target(
-        self, tensordict: TensorDictBase, in_use: torch.Tensor | None
-    ) -> None:
-        """Zero the value targets of the samples out of the critic loss (see ``forward``)."""
-        target = tensordict.get(self.tensor_keys.value_target, default=None)
-        if in_use is None or target is None:
-            return
-        tensordict.set(
-            self.tensor_keys.value_target,
-            torch.where(self._expand_loss_mask(in_use, target), target, 0),
-        )
-
     # -- advantages -------------------------------------------------------------------------
 
     def _advantage(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, bool]:
@@ -177,47 +197,143 @@ class SampleDropoutLossMixin:
         )
         return tensordict.get(self.tensor_keys.advantage), True
 
+    # -- hooks of TorchRL's forward ---------------------------------------------------------
+    # Each acts only on the forward's private copy of the input, which carries the kept samples
+    # under ``_KEPT`` when dropout is on; without dropout they are TorchRL's own.
+
     def _standardize_advantage(
         self, advantage: torch.Tensor, tensordict: TensorDictBase
     ) -> torch.Tensor:
         """Standardise over the kept samples when dropout is on (as in the authors' release)."""
-        keep = tensordict.get(self.tensor_keys.sample_dropout_mask, default=None)
-        if self.dropout_threshold is None or keep is None:
+        kept = tensordict.get(_KEPT, default=None)
+        if kept is None:
             return super()._standardize_advantage(advantage, tensordict)
-        kept = self._expand_loss_mask(keep.bool(), advantage)
         return masked_standardize(
-            advantage, kept, exclude_dims=tuple(self.normalize_advantage_exclude_dims)
+            advantage,
+            self._expand_loss_mask(kept, advantage),
+            exclude_dims=tuple(self.normalize_advantage_exclude_dims),
         )
 
-    # -- the objective ----------------------------------------------------------------------
+    def _log_weight(
+        self, tensordict: TensorDictBase, adv_shape: torch.Size
+    ) -> tuple[torch.Tensor, Any, torch.Tensor, torch.Tensor | None]:
+        """TorchRL's log-ratio, with the log-ratio of dropped samples selected to 0.
 
-    def _surrogate(
-        self,
-        log_weight: torch.Tensor,
-        log_is_weight: torch.Tensor | None,
-        advantage: torch.Tensor,
-        kept: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Per-sample surrogate ``r * A`` to maximise, and extra per-sample diagnostics.
-
-        The diagnostics are averaged over the kept samples (``kept``, ``None``: every sample).
+        Selected before TorchRL's forward exponentiates it: an overflowing ratio (the very
+        samples dropout removes) would otherwise be NaN in the backward pass of the masked mean.
         """
-        log_behaviour_weight = log_weight if log_is_weight is None else log_weight + log_is_weight
-        return log_behaviour_weight.exp() * advantage, {}
+        log_weight, dist, kl_approx, log_is_weight = super()._log_weight(tensordict, adv_shape)
+        kept = tensordict.get(_KEPT, default=None)
+        if kept is not None:
+            log_weight = torch.where(self._expand_loss_mask(kept, log_weight), log_weight, 0)
+        return log_weight, dist, kl_approx, log_is_weight
 
-    def _reduce_kept(
+    def loss_critic(self, tensordict: TensorDictBase) -> tuple[torch.Tensor | None, ...]:
+        """TorchRL's critic loss; with dropout on, the targets outside the critic loss set to 0.
+
+        The samples outside (dropped with ``critic_dropout``, or invalid) are selected out of
+        the mean afterwards; a non-finite target there would still be NaN in the backward pass.
+        """
+        kept = tensordict.get(_KEPT, default=None)
+        target = tensordict.get(self.tensor_keys.value_target, default=None)
+        if kept is not None and target is not None:
+            in_use = kept if self.critic_dropout else self._validity_mask(tensordict, kept)
+            if in_use is not None:
+                in_use = self._expand_loss_mask(in_use, target)
+                tensordict.set(self.tensor_keys.value_target, torch.where(in_use, target, 0))
+        return super().loss_critic(tensordict)
+
+    def _reduce_loss(
+        self,
+        loss: torch.Tensor,
+        tensordict: TensorDictBase | None = None,
+        *,
+        mask: torch.Tensor | None = None,
+        reduction: str | None = None,
+        weights: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """TorchRL's reduction; per sample when TorchRL's forward reduces a term under dropout.
+
+        TorchRL's forward reduces every ``loss_*`` term over the same samples; under dropout the
+        objective (and the critic with ``critic_dropout``) is averaged over the kept samples and
+        the rest over the valid ones, so :meth:`forward` reduces each term itself.
+        """
+        deferred = (
+            tensordict is not None
+            and mask is None
+            and reduction is None
+            and weights is None
+            and tensordict.get(_KEPT, default=None) is not None
+        )
+        if deferred:
+            return loss
+        return super()._reduce_loss(
+            loss, tensordict, mask=mask, reduction=reduction, weights=weights
+        )
+
+    def _reduce_over(
         self, loss: torch.Tensor, tensordict: TensorDictBase, kept: torch.Tensor | None
     ) -> torch.Tensor:
         """TorchRL's reduction of ``loss`` over valid samples, restricted to ``kept`` if given."""
         if kept is None:
-            return self._reduce_loss(loss, tensordict).squeeze(-1)
+            return super()._reduce_loss(loss, tensordict, reduction=self.reduction)
+        kept = self._expand_loss_mask(kept, loss)
         if self.reduction == "none":
             # keep the per-sample shape aligned with the input batch, dropped samples at zero
-            return self._reduce_loss(torch.where(kept, loss, 0), tensordict).squeeze(-1)
-        return self._reduce_loss(loss, tensordict, mask=kept).squeeze(-1)
+            return super()._reduce_loss(
+                torch.where(kept, loss, 0), tensordict, reduction=self.reduction
+            )
+        return super()._reduce_loss(loss, tensordict, mask=kept, reduction=self.reduction)
+
+    # -- diagnostics ------------------------------------------------------------------------
+
+    def _clip_bounds_or_none(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The log-ratio bounds of the clipped surrogate, ``None`` for the plain ``r * A``."""
+        return None
 
     @torch.no_grad()
-    def ratio_statistics(self, tensordict: TensorDictBase) -> TensorDict:
+    def _diagnostics(
+        self,
+        tensordict: TensorDictBase,
+        advantage: torch.Tensor,
+        log_weight: torch.Tensor,
+        log_is_weight: torch.Tensor | None,
+        kl_approx: torch.Tensor,
+        valid: torch.Tensor | None,
+        kept: torch.Tensor | None,
+    ) -> dict[str, torch.Tensor]:
+        """Every statistic of :data:`DIAGNOSTIC_KEYS` and :data:`SHARED_STATISTIC_KEYS`."""
+        advantage = self._maybe_normalize_advantage(advantage, tensordict, update_norm=False)
+        advantage = _broadcast_advantage_to_log_weight(advantage, log_weight)
+        in_use = valid if kept is None else kept
+        clip_bounds = self._clip_bounds_or_none()
+        surrogate = masked_surrogate_terms(
+            log_weight,
+            advantage.expand_as(log_weight),
+            in_use,
+            clip_bounds=clip_bounds,
+            log_is_weight=log_is_weight,
+        )
+        log_behaviour_weight = log_weight if log_is_weight is None else log_weight + log_is_weight
+        over_kept = {}
+        if clip_bounds is not None:
+            clipped = log_weight.clamp(*clip_bounds) != log_weight
+            over_kept["clip_fraction"] = clipped.to(log_weight.dtype)
+        statistics = dropout_diagnostics(
+            log_behaviour_weight,
+            valid,
+            kept,
+            over_valid={"kl_approx": kl_approx},
+            over_kept=over_kept,
+            surrogate=surrogate,
+        )
+        # as ClipPPOLoss: the ratio over every sample, before dropout (``ratio_max``: the kept)
+        ratio = log_behaviour_weight.exp()
+        statistics["max_ratio"], statistics["mean_ratio"] = ratio.max(), ratio.mean()
+        return statistics
+
+    @torch.no_grad()
+    def ratio_statistics(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Ratio diagnostics of the current policy on ``tensordict``, without gradient.
 
         Call it after an optimizer step to measure the step (ESPO's ratio deviation, the
@@ -245,75 +361,49 @@ class SampleDropoutLossMixin:
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The losses over the kept samples and the diagnostics listed in docs/theory.md."""
+        """TorchRL's forward over the kept samples, and the diagnostics of docs/theory.md.
+
+        Without dropout (threshold ``None``) the losses and TorchRL's statistics are exactly
+        those of the TorchRL parent class; the diagnostics of sample dropout are added.
+        """
         tensordict = tensordict.clone(False)
         self._check_input_keys(tensordict)
-        advantage, update_norm = self._advantage(tensordict)
-        log_weight, dist, kl_approx, log_is_weight = self._log_weight(
-            tensordict, adv_shape=advantage.shape[:-1]
-        )
+        advantage, estimated = self._advantage(tensordict)
+        if estimated and self.advantage_norm is not None:
+            # TorchRL's forward updates the return statistics when it estimates the advantage
+            self._scale_advantage(advantage, tensordict, update=True)
+        with torch.no_grad():
+            log_weight, _, kl_approx, log_is_weight = self._log_weight(
+                tensordict, adv_shape=advantage.shape[:-1]
+            )
         valid = self._validity_mask(tensordict, log_weight)
         kept = self._kept_mask(tensordict, log_weight, valid)
         if kept is not None:
-            tensordict.set(self.tensor_keys.sample_dropout_mask, kept.squeeze(-1))
-        advantage = self._maybe_normalize_advantage(advantage, tensordict, update_norm=update_norm)
-        _check_advantage_broadcast(advantage, log_weight)
+            tensordict.set(_KEPT, kept)
 
-        kept_or_valid = valid if kept is None else kept
-        if kept_or_valid is not None:
-            # Samples out of the loss leave the graph: an overflowing ratio (the very samples
-            # dropout removes) times a zero selector would be NaN in the backward pass.
-            advantage = torch.where(kept_or_valid, advantage, 0)
-            surrogate_log_weight = torch.where(kept_or_valid, log_weight, 0)
-        else:
-            surrogate_log_weight = log_weight
-        gain, surrogate_diagnostics = self._surrogate(
-            surrogate_log_weight, log_is_weight, advantage, kept_or_valid
-        )
-        td_out = TensorDict({"loss_objective": self._reduce_kept(-gain, tensordict, kept)})
+        td_out = super().forward(tensordict)
+        if kept is not None:
+            td_out.set("loss_objective", self._reduce_over(td_out["loss_objective"], tensordict, kept))
+            if "loss_critic" in td_out.keys():
+                critic_kept = kept if self.critic_dropout else None
+                td_out.set(
+                    "loss_critic", self._reduce_over(td_out["loss_critic"], tensordict, critic_kept)
+                )
+            if "loss_entropy" in td_out.keys():
+                loss_entropy = self._reduce_over(td_out["loss_entropy"], tensordict, None)
+                if self.on_empty == "skip":
+                    # a minibatch that keeps nothing contributes nothing, entropy bonus included
+                    loss_entropy = torch.where(kept.any(), loss_entropy, 0)
+                td_out.set("loss_entropy", loss_entropy)
 
-        if self.entropy_bonus:
-            entropy = self._get_entropy(dist, adv_shape=advantage.shape[:-1])
-            if is_tensor_collection(entropy):
-                td_out.set("composite_entropy", entropy.detach())
-                total_entropy = _sum_td_features(entropy)
-            else:
-                total_entropy = entropy
-            td_out.set("entropy", masked_mean(total_entropy.detach(), valid))
-            loss_entropy = self._reduce_kept(self._weighted_loss_entropy(entropy), tensordict, None)
-            if kept is not None and self.on_empty == "skip":
-                # a minibatch that keeps nothing contributes nothing, entropy bonus included
-                loss_entropy = torch.where(kept.any(), loss_entropy, torch.zeros_like(loss_entropy))
-            td_out.set("loss_entropy", loss_entropy)
-        if self._has_critic:
-            critic_kept = kept if self.critic_dropout else None
-            self._sanitize_value_target(tensordict, valid if critic_kept is None else critic_kept)
-            loss_critic, value_clip_fraction, explained_variance = self.loss_critic(tensordict)
-            td_out.set("loss_critic", self._reduce_kept(loss_critic, tensordict, critic_kept))
-            if value_clip_fraction is not None:
-                td_out.set("value_clip_fraction", value_clip_fraction)
-            if explained_variance is not None:
-                td_out.set("explained_variance", explained_variance)
-
-        log_behaviour_weight = log_weight if log_is_weight is None else log_weight + log_is_weight
-        td_out.update(
-            dropout_diagnostics(
-                log_behaviour_weight.detach(),
-                valid,
-                kept,
-                over_valid={"kl_approx": kl_approx.detach()},
-                over_kept=surrogate_diagnostics,
-                surrogate=gain.detach(),
-            )
+        statistics = self._diagnostics(
+            tensordict, advantage, log_weight, log_is_weight, kl_approx, valid, kept
         )
-        self._clear_weakrefs(
-            tensordict,
-            td_out,
-            "actor_network_params",
-            "critic_network_params",
-            "target_actor_network_params",
-            "target_critic_network_params",
-        )
+        td_out.update({key: statistics[key] for key in DIAGNOSTIC_KEYS})
+        for key in SHARED_STATISTIC_KEYS:
+            # without dropout TorchRL's own value stands; ours fills in what the parent lacks
+            if key in self.out_keys and (kept is not None or key not in td_out.keys()):
+                td_out.set(key, statistics[key])
         return td_out
 
 

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
-from tensordict.utils import NestedKey
 from torchrl.objectives import PPOLoss
 
 from torchrl_sd.masks import OnEmpty, Side
@@ -61,20 +59,6 @@ class SDESPOLoss(RatioDropoutLossMixin, PPOLoss):
         >>> float(out["kept_fraction"])  # the data were just sampled: every ratio is 1
         1.0
     """
-
-    @dataclass
-    class _AcceptedKeys(PPOLoss._AcceptedKeys):
-        """The keys of :class:`~torchrl.objectives.PPOLoss`, plus the dropout mask.
-
-        Attributes:
-            sample_dropout_mask (NestedKey): where a precomputed dropout mask is read from.
-                Defaults to ``"sample_dropout_mask"``.
-        """
-
-        sample_dropout_mask: NestedKey = "sample_dropout_mask"
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
 
     def __init__(
         self,

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
-from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_sd.masks import OnEmpty, Side
@@ -85,22 +83,6 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
         True
     """
 
-    @dataclass
-    class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
-        """The keys of :class:`~torchrl.objectives.ClipPPOLoss`, plus the dropout mask.
-
-        Attributes:
-            sample_dropout_mask (NestedKey): where a precomputed dropout mask is read from
-                (written by :class:`~torchrl_sd.SampleDropoutTransform`). Defaults to
-                ``"sample_dropout_mask"``.
-        """
-
-        sample_dropout_mask: NestedKey = "sample_dropout_mask"
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
-    surrogate_diagnostic_keys = ("clip_fraction",)
-
     def __init__(
         self,
         actor_network: ProbabilisticTensorDictSequential | None = None,
@@ -122,18 +104,5 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
             **kwargs,
         )
 
-    def _surrogate(
-        self,
-        log_weight: torch.Tensor,
-        log_is_weight: torch.Tensor | None,
-        advantage: torch.Tensor,
-        kept: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``min(r A, clip(r, 1-eps, 1+eps) A)``; which samples are clipped, for ``clip_fraction``."""
-        clipped_log_weight = log_weight.clamp(*self._clip_bounds)
-        clipped = clipped_log_weight != log_weight
-        if log_is_weight is not None:
-            log_weight = log_weight + log_is_weight
-            clipped_log_weight = clipped_log_weight + log_is_weight
-        gain = torch.minimum(log_weight.exp() * advantage, clipped_log_weight.exp() * advantage)
-        return gain, {"clip_fraction": clipped.to(gain.dtype).detach()}
+    def _clip_bounds_or_none(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._clip_bounds

@@ -8,7 +8,6 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
-from tensordict.utils import NestedKey
 from torchrl.objectives import PPOLoss
 
 from torchrl_sd.masks import OnEmpty, apply_on_empty, check_threshold, kl_dropout_mask
@@ -20,7 +19,13 @@ from torchrl_sd.natural_gradient import (
     trust_region_step,
 )
 from torchrl_sd.objectives._dropout import SampleDropoutLossMixin
-from torchrl_sd.stats import mask_count, masked_mean, masked_standardize, per_sample_kl
+from torchrl_sd.stats import (
+    mask_count,
+    masked_mean,
+    masked_standardize,
+    masked_surrogate_terms,
+    per_sample_kl,
+)
 
 
 class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
@@ -95,19 +100,6 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         >>> loss(data)["loss_critic"].backward()  # then step the critic's optimizer
     """
 
-    @dataclass
-    class _AcceptedKeys(PPOLoss._AcceptedKeys):
-        """The keys of :class:`~torchrl.objectives.PPOLoss`, plus the dropout mask.
-
-        Attributes:
-            sample_dropout_mask (NestedKey): where a precomputed dropout mask is read from.
-                Defaults to ``"sample_dropout_mask"``.
-        """
-
-        sample_dropout_mask: NestedKey = "sample_dropout_mask"
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
     threshold_name = "rho"
 
     def __init__(
@@ -192,12 +184,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             advantage = masked_standardize(
                 advantage, in_use, exclude_dims=tuple(self.normalize_advantage_exclude_dims)
             )
-        surrogate_log_weight = log_weight
-        if in_use is not None:
-            # as in forward: samples out of the surrogate must not carry NaN gradients
-            advantage = torch.where(in_use, advantage, 0)
-            surrogate_log_weight = torch.where(in_use, log_weight, 0)
-        gain, _ = self._surrogate(surrogate_log_weight, log_is_weight, advantage, in_use)
+        gain = masked_surrogate_terms(log_weight, advantage, in_use, log_is_weight=log_is_weight)
         kl = per_sample_kl(batch.old_dist, dist, log_weight.squeeze(-1)).unsqueeze(-1)
         return masked_mean(gain, in_use), masked_mean(kl, batch.valid), kl
 

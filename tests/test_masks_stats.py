@@ -17,6 +17,7 @@ from torchrl_sd import (
     masked_mean,
     masked_min,
     masked_standardize,
+    masked_surrogate_terms,
     masked_variance,
     per_sample_kl,
     ratio_dropout_mask,
@@ -150,3 +151,44 @@ def test_per_sample_kl_estimator_fallback():
         per_sample_kl(NoKL(validate_args=False), NoKL(validate_args=False), log_ratio), expected
     )
     assert (expected >= 0).all()
+
+
+def test_masked_surrogate_terms_by_hand():
+    ratio = torch.tensor([0.5, 0.9, 1.1, 1.5, 1.3])
+    advantage = torch.tensor([1.0, -2.0, 3.0, -1.0, 2.0])
+    kept = torch.tensor([True, True, True, True, False])
+    log_ratio = ratio.log().requires_grad_()
+    plain = masked_surrogate_terms(log_ratio, advantage, kept)
+    torch.testing.assert_close(plain, torch.tensor([0.5, -1.8, 3.3, -1.5, 0.0]))
+    # PPO's clip at eps = 0.2: min(r A, clip(r, 0.8, 1.2) A)
+    bounds = (math.log(0.8), math.log(1.2))
+    clipped = masked_surrogate_terms(log_ratio, advantage, kept, clip_bounds=bounds)
+    torch.testing.assert_close(clipped, torch.tensor([0.5, -1.8, 3.3, -1.5, 0.0]))
+    advantage = -advantage
+    clipped = masked_surrogate_terms(log_ratio, advantage, kept, clip_bounds=bounds)
+    torch.testing.assert_close(clipped, torch.tensor([-0.8, 1.8, -3.3, 1.2, 0.0]))
+    # the behaviour weight multiplies both branches
+    weight = torch.tensor([2.0, 1.0, 1.0, 1.0, 1.0])
+    weighted = masked_surrogate_terms(
+        log_ratio, advantage, kept, clip_bounds=bounds, log_is_weight=weight.log()
+    )
+    torch.testing.assert_close(weighted[0], torch.tensor(-1.6))
+    # d s_i / d l_i = r_i A_i on an unclipped kept sample, 0 on a clipped or dropped one
+    (grad,) = torch.autograd.grad(clipped.sum(), log_ratio)
+    torch.testing.assert_close(grad, torch.tensor([0.0, 1.8, -3.3, 0.0, 0.0]))
+
+
+def test_masked_surrogate_terms_drop_an_overflowing_ratio_without_nan():
+    log_ratio = torch.tensor([0.0, 800.0], requires_grad=True)  # exp(800) = inf
+    terms = masked_surrogate_terms(log_ratio, torch.ones(2), torch.tensor([True, False]))
+    (grad,) = torch.autograd.grad(terms.sum(), log_ratio)
+    assert torch.equal(terms, torch.tensor([1.0, 0.0]))
+    assert torch.equal(grad, torch.tensor([1.0, 0.0]))
+
+
+@pytest.mark.parametrize("name", ["advantage", "mask", "log_is_weight"])
+def test_masked_surrogate_terms_check_shapes(name):
+    args = {"advantage": torch.ones(4, 1), "mask": None, "log_is_weight": None}
+    args[name] = torch.ones(4, dtype=torch.bool if name == "mask" else torch.float)
+    with pytest.raises(ValueError, match=rf"{name} must have the shape of log_ratio \(4, 1\)"):
+        masked_surrogate_terms(torch.zeros(4, 1), **args)

@@ -27,6 +27,7 @@ _EXPORTS: dict[str, str] = {
     "masked_mean": "torchrl_sd.stats",
     "masked_min": "torchrl_sd.stats",
     "masked_standardize": "torchrl_sd.stats",
+    "masked_surrogate_terms": "torchrl_sd.stats",
     "masked_variance": "torchrl_sd.stats",
     "per_sample_kl": "torchrl_sd.stats",
 }

@@ -52,6 +52,8 @@ SHARED_STATISTIC_KEYS: tuple[str, ...] = (
     "max_ratio",
     "mean_ratio",
 )
+#: The statistics of :data:`SHARED_STATISTIC_KEYS` the losses add where the parent lacks them.
+ADDED_STATISTIC_KEYS: tuple[str, ...] = ("kl_approx", "ESS")
 # Where the forward hands the kept samples to TorchRL's forward, in its private copy of the
 # input. Not the user-facing ``sample_dropout_mask`` key: the hooks below must act only inside
 # the forward, not on a mask the input carries (``SDTRPOLoss.update_actor`` reads that one).
@@ -106,7 +108,7 @@ class SampleDropoutLossMixin:
             keys = list(super().out_keys)
             if self._has_critic and "loss_critic" not in keys:
                 keys.append("loss_critic")
-            keys.extend(key for key in ("kl_approx", "ESS") if key not in keys)
+            keys.extend(key for key in ADDED_STATISTIC_KEYS if key not in keys)
             keys.extend(DIAGNOSTIC_KEYS)
             self._out_keys = keys
         return self._out_keys
@@ -383,7 +385,9 @@ class SampleDropoutLossMixin:
 
         td_out = super().forward(tensordict)
         if kept is not None:
-            td_out.set("loss_objective", self._reduce_over(td_out["loss_objective"], tensordict, kept))
+            td_out.set(
+                "loss_objective", self._reduce_over(td_out["loss_objective"], tensordict, kept)
+            )
             if "loss_critic" in td_out.keys():
                 critic_kept = kept if self.critic_dropout else None
                 td_out.set(
@@ -402,7 +406,10 @@ class SampleDropoutLossMixin:
         td_out.update({key: statistics[key] for key in DIAGNOSTIC_KEYS})
         for key in SHARED_STATISTIC_KEYS:
             # without dropout TorchRL's own value stands; ours fills in what the parent lacks
-            if key in self.out_keys and (kept is not None or key not in td_out.keys()):
+            from_torchrl = key in td_out.keys()
+            if (from_torchrl and kept is not None) or (
+                not from_torchrl and key in ADDED_STATISTIC_KEYS
+            ):
                 td_out.set(key, statistics[key])
         return td_out
 

@@ -49,10 +49,12 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
             ``entropy_coeff``, ``critic_coeff``, ``loss_critic_type``, ``normalize_advantage``,
             ``functional``, ``reduction``, ...).
 
-    The output holds ``loss_objective``, ``loss_critic``, ``loss_entropy``, ``entropy``,
-    ``clip_fraction`` (over kept samples) and the diagnostics ``kept_fraction``,
-    ``surrogate_variance``, ``ratio_max``, ``ratio_min``, ``ratio_mean_bias``,
-    ``ratio_deviation``, ``kl_approx`` and ``ESS``.
+    The output holds every entry of :class:`~torchrl.objectives.ClipPPOLoss` (``loss_objective``,
+    ``loss_critic``, ``loss_entropy``, ``entropy``, ``clip_fraction``, ``ESS``, ``kl_approx``,
+    ``max_ratio``, ``mean_ratio``, ...; with dropout ``clip_fraction`` and ``ESS`` are over the
+    kept samples) and the diagnostics ``kept_fraction``, ``surrogate_variance``, ``ratio_max``,
+    ``ratio_min``, ``ratio_mean_bias`` and ``ratio_deviation``. The forward is ClipPPOLoss's own,
+    with the mask handed to it (docs/theory.md, "The forward pass").
 
     Examples:
         >>> import torch
@@ -105,4 +107,5 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
         )
 
     def _clip_bounds_or_none(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """ClipPPOLoss's log-ratio bounds ``(log(1 - eps_low), log(1 + eps_high))``."""
         return self._clip_bounds

@@ -137,7 +137,7 @@ def test_no_dropout_is_torchrl_for_per_token_log_ratios(loss_name):
     make_sd, torchrl_class = PAIRS[loss_name]
     actor, batch = per_token_batch()
     ref_actor = copy.deepcopy(actor)
-    settings = dict(SETTINGS, entropy_bonus=False, normalize_advantage=False)
+    settings = dict(SETTINGS, entropy_bonus=False, normalize_advantage=False, critic_coeff=None)
     sd_loss = make_sd(actor, None, **settings)
     ref_loss = torchrl_class(ref_actor, None, **settings)
     assert ref_loss(batch.clone())["loss_objective"].shape == ()
@@ -158,3 +158,12 @@ def test_clipped_torchrl_statistics_are_the_hand_computed_ones():
     torch.testing.assert_close(out["ESS"], ratio.sum() ** 2 / (ratio.numel() * (ratio**2).sum()))
     clipped = ((ratio < 0.8) | (ratio > 1.2)).float().mean()
     torch.testing.assert_close(out["clip_fraction"], clipped)
+
+
+def test_per_token_dropout_with_advantage_standardisation_is_refused():
+    actor, batch = per_token_batch()
+    loss = SDClipPPOLoss(
+        actor, None, delta=0.3, critic_coeff=None, entropy_bonus=False, normalize_advantage=True
+    )
+    with pytest.raises(ValueError, match=r"mask has shape \(16, 3, 1\), the advantage \(16, 1\)"):
+        loss(batch)

@@ -210,6 +210,13 @@ class SampleDropoutLossMixin:
         kept = tensordict.get(_KEPT, default=None)
         if kept is None:
             return super()._standardize_advantage(advantage, tensordict)
+        if kept.ndim > advantage.ndim:
+            raise ValueError(
+                "normalize_advantage with sample dropout needs one advantage per log-ratio: the "
+                f"mask has shape {tuple(kept.shape)}, the advantage {tuple(advantage.shape)} "
+                "(per-token log-ratios). Standardise the advantages beforehand and pass "
+                "normalize_advantage=False."
+            )
         return masked_standardize(
             advantage,
             self._expand_loss_mask(kept, advantage),

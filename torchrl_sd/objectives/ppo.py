@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
-from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_sd.masks import OnEmpty, Side
@@ -51,10 +49,12 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
             ``entropy_coeff``, ``critic_coeff``, ``loss_critic_type``, ``normalize_advantage``,
             ``functional``, ``reduction``, ...).
 
-    The output holds ``loss_objective``, ``loss_critic``, ``loss_entropy``, ``entropy``,
-    ``clip_fraction`` (over kept samples) and the diagnostics ``kept_fraction``,
-    ``surrogate_variance``, ``ratio_max``, ``ratio_min``, ``ratio_mean_bias``,
-    ``ratio_deviation``, ``kl_approx`` and ``ESS``.
+    The output holds every entry of :class:`~torchrl.objectives.ClipPPOLoss` (``loss_objective``,
+    ``loss_critic``, ``loss_entropy``, ``entropy``, ``clip_fraction``, ``ESS``, ``kl_approx``,
+    ``max_ratio``, ``mean_ratio``, ...; with dropout ``clip_fraction`` and ``ESS`` are over the
+    kept samples) and the diagnostics ``kept_fraction``, ``surrogate_variance``, ``ratio_max``,
+    ``ratio_min``, ``ratio_mean_bias`` and ``ratio_deviation``. The forward is ClipPPOLoss's own,
+    with the mask handed to it (docs/theory.md, "The forward pass").
 
     Examples:
         >>> import torch
@@ -85,22 +85,6 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
         True
     """
 
-    @dataclass
-    class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
-        """The keys of :class:`~torchrl.objectives.ClipPPOLoss`, plus the dropout mask.
-
-        Attributes:
-            sample_dropout_mask (NestedKey): where a precomputed dropout mask is read from
-                (written by :class:`~torchrl_sd.SampleDropoutTransform`). Defaults to
-                ``"sample_dropout_mask"``.
-        """
-
-        sample_dropout_mask: NestedKey = "sample_dropout_mask"
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
-    surrogate_diagnostic_keys = ("clip_fraction",)
-
     def __init__(
         self,
         actor_network: ProbabilisticTensorDictSequential | None = None,
@@ -122,18 +106,6 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
             **kwargs,
         )
 
-    def _surrogate(
-        self,
-        log_weight: torch.Tensor,
-        log_is_weight: torch.Tensor | None,
-        advantage: torch.Tensor,
-        kept: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``min(r A, clip(r, 1-eps, 1+eps) A)``; which samples are clipped, for ``clip_fraction``."""
-        clipped_log_weight = log_weight.clamp(*self._clip_bounds)
-        clipped = clipped_log_weight != log_weight
-        if log_is_weight is not None:
-            log_weight = log_weight + log_is_weight
-            clipped_log_weight = clipped_log_weight + log_is_weight
-        gain = torch.minimum(log_weight.exp() * advantage, clipped_log_weight.exp() * advantage)
-        return gain, {"clip_fraction": clipped.to(gain.dtype).detach()}
+    def _clip_bounds_or_none(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """ClipPPOLoss's log-ratio bounds ``(log(1 - eps_low), log(1 + eps_high))``."""
+        return self._clip_bounds

@@ -281,15 +281,13 @@ def make_logger(cfg: DictConfig, run_dir: Path) -> Any:
 
 
 def final_summary(run_dir: Path) -> dict[str, Any]:
-    """Final training return (mean over the last 10 iterations with episodes) and last eval."""
-    from torchrl_sd.training.run_files import read_metrics
+    """Final training return and final evaluation return, as the report defines them."""
+    from torchrl_sd.training.run_files import final_eval_return, final_return, read_metrics
 
     rows = read_metrics(run_dir)
-    returns = [r["train_return"] for r in rows if r["train_return"] is not None][-10:]
-    evals = [r["eval_return"] for r in rows if r["eval_return"] is not None]
     return {
-        "final_return": sum(returns) / len(returns) if returns else None,
-        "final_eval_return": evals[-1] if evals else None,
+        "final_return": final_return(r["train_return"] for r in rows),
+        "final_eval_return": final_eval_return(r["eval_return"] for r in rows),
     }
 
 

@@ -1,4 +1,9 @@
-"""Command line of the report: ``python recipes/report.py DIR... [--out OUT]``."""
+"""Command line of the report.
+
+``python recipes/report.py DIR... [--out OUT]`` writes the report of the runs under ``DIR``;
+``python recipes/report.py archive DIR... --to RECORDS`` writes a record of every finished run
+under ``DIR`` into ``RECORDS``, from which the report is written as from the runs.
+"""
 
 from __future__ import annotations
 
@@ -7,24 +12,31 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchrl_sd.report import tables
+from torchrl_sd.report import aggregates, diagnostics, paper_comparison, results
+from torchrl_sd.report.cells import build_cells
+from torchrl_sd.report.formatting import write_csv
+from torchrl_sd.report.records import RECORD_SUFFIX, archive
 from torchrl_sd.report.runs import find_run_dirs, load_runs
 
 #: Exit status for bad input (a directory that does not exist or holds no run), as argparse's.
 EXIT_BAD_INPUT = 2
+#: The first argument that selects the archive command instead of the report.
+ARCHIVE_COMMAND = "archive"
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the report."""
     parser = argparse.ArgumentParser(
         prog="report",
-        description="Tables, aggregate statistics and figures of torchrl_sd training runs.",
+        description="Tables, aggregate statistics and figures of torchrl_sd training runs. "
+        f"'report {ARCHIVE_COMMAND} --help': keeping a record of runs.",
     )
     parser.add_argument(
         "dirs",
         nargs="+",
         metavar="DIR",
-        help="run directories (holding config.yaml) or sweep directories, searched at any depth",
+        help="run directories (holding config.yaml), run records (*" + RECORD_SUFFIX + ") or "
+        "directories holding either, searched at any depth",
     )
     parser.add_argument(
         "--out", type=Path, help="output directory (default: DIR/report of the first DIR)"
@@ -49,13 +61,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def build_archive_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``report archive``."""
+    parser = argparse.ArgumentParser(
+        prog=f"report {ARCHIVE_COMMAND}",
+        description="Write a compressed record of every finished run (config, summary, metrics, "
+        "the machine and the commit) to commit beside the results; the report reads records "
+        "like run directories.",
+    )
+    parser.add_argument(
+        "dirs",
+        nargs="+",
+        metavar="DIR",
+        help="run directories or sweep directories, searched at any depth",
+    )
+    parser.add_argument(
+        "--to", type=Path, required=True, help="directory of the records, e.g. docs/results/S/runs"
+    )
+    return parser
+
+
 def _bad_input(dirs: Sequence[str]) -> str | None:
     for name in dirs:
         path = Path(name)
-        if not path.is_dir():
+        if not path.exists():
             return f"{name}: no such directory"
         if not find_run_dirs(path):
-            return f"{name}: no run directory (a directory holding config.yaml) in it"
+            return (
+                f"{name}: no run in it (a directory holding config.yaml, or a *{RECORD_SUFFIX} "
+                "record)"
+            )
     return None
 
 
@@ -70,11 +105,25 @@ def write_report(
 ) -> dict[str, object]:
     """Read the runs under ``dirs`` and write the report into ``out``.
 
+    Args:
+        dirs: run directories, run records, or directories holding them.
+        out: the output directory.
+        include_unfinished: count runs without ``summary.json``.
+        group_by: config keys whose values split an algorithm into columns.
+        reps: bootstrap replicates of every interval.
+        seed: seed of the bootstrap.
+        figures: write the figures (needs matplotlib).
+
     Returns:
         A summary: ``runs``, ``counted``, ``files`` (the paths written) and ``warnings``.
+
+    Examples:
+        >>> write_report(["multirun"], Path("report"), reps=2000)  # doctest: +SKIP
     """
+    if reps < 1:
+        raise ValueError(f"reps must be at least 1, got {reps}")
     runs = load_runs(list(dirs), tuple(group_by))
-    cells = tables.build_cells(runs, include_unfinished)
+    cells = build_cells(runs, include_unfinished, reps=reps, seed=seed)
     out.mkdir(parents=True, exist_ok=True)
     files = []
 
@@ -82,22 +131,20 @@ def write_report(
         (out / name).write_text(text)
         files.append(out / name)
 
-    write("results.md", tables.render_results(cells, runs))
-    tables.write_csv(out / "results.csv", tables.RESULTS_COLUMNS, tables.results_rows(cells))
-    files.append(out / "results.csv")
-    tables.write_csv(
-        out / "runs.csv", tables.RUNS_COLUMNS, tables.runs_rows(runs, include_unfinished)
-    )
-    files.append(out / "runs.csv")
-    diagnostics = tables.diagnostics_rows(cells)
-    write("diagnostics.md", tables.render_diagnostics(diagnostics))
-    tables.write_csv(out / "diagnostics.csv", tables.diagnostics_columns(), diagnostics)
-    files.append(out / "diagnostics.csv")
-    aggregate, notes = tables.aggregate_rows(cells, reps=reps, seed=seed)
-    write("aggregates.md", tables.render_aggregates(aggregate, notes, reps, seed))
-    tables.write_csv(out / "aggregates.csv", tables.AGGREGATE_COLUMNS, aggregate)
-    files.append(out / "aggregates.csv")
-    comparison = tables.render_paper_comparison(cells, aggregate)
+    def write_table(name: str, columns: Sequence[str], rows: list[dict]) -> None:
+        write_csv(out / name, columns, rows)
+        files.append(out / name)
+
+    write("results.md", results.render_results(cells, runs))
+    write_table("results.csv", results.RESULTS_COLUMNS, results.results_rows(cells))
+    write_table("runs.csv", results.RUNS_COLUMNS, results.runs_rows(runs, include_unfinished))
+    diagnostic_rows = diagnostics.diagnostics_rows(cells)
+    write("diagnostics.md", diagnostics.render_diagnostics(diagnostic_rows, reps))
+    write_table("diagnostics.csv", diagnostics.diagnostics_columns(), diagnostic_rows)
+    aggregate, notes = aggregates.aggregate_rows(cells, reps=reps, seed=seed)
+    write("aggregates.md", aggregates.render_aggregates(aggregate, notes, reps, seed))
+    write_table("aggregates.csv", aggregates.AGGREGATE_COLUMNS, aggregate)
+    comparison = paper_comparison.render_paper_comparison(cells, aggregate)
     if comparison is not None:
         write("paper_comparison.md", comparison)
     warnings = []
@@ -107,7 +154,8 @@ def write_report(
         except ImportError as error:  # matplotlib missing
             warnings.append(f"no figures: {error}")
         else:
-            files.extend(write_figures(cells, aggregate, out / "figures"))
+            profiles = aggregates.performance_profiles(cells, reps=reps, seed=seed)
+            files.extend(write_figures(cells, aggregate, profiles, out / "figures"))
     return {
         "runs": len(runs),
         "counted": sum(run.counted(include_unfinished) for run in runs),
@@ -116,14 +164,43 @@ def write_report(
     }
 
 
+def archive_main(argv: Sequence[str]) -> int:
+    """``report archive DIR... --to RECORDS``; returns the exit status (2 for bad input)."""
+    args = build_archive_parser().parse_args(argv)
+    problem = _bad_input(args.dirs)
+    if problem:
+        print(f"report {ARCHIVE_COMMAND}: error: {problem}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        written, notes = archive(args.dirs, args.to)
+    except ValueError as error:
+        print(f"report {ARCHIVE_COMMAND}: error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for note in notes:
+        print(f"report {ARCHIVE_COMMAND}: note: {note}", file=sys.stderr)
+    total = sum(size for _, size in written)
+    largest = max((size for _, size in written), default=0)
+    print(
+        f"report {ARCHIVE_COMMAND}: {len(written)} records, {total / 1024:.0f} kB "
+        f"(largest {largest / 1024:.0f} kB), in {args.to}"
+    )
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the report; returns the exit status (2 for bad input)."""
+    """Run the report (or ``archive``); returns the exit status (2 for bad input)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == [ARCHIVE_COMMAND]:
+        return archive_main(argv[1:])
     args = build_parser().parse_args(argv)
     problem = _bad_input(args.dirs)
     if problem:
         print(f"report: error: {problem}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    out = args.out if args.out is not None else Path(args.dirs[0]) / "report"
+    first = Path(args.dirs[0])
+    out = (
+        args.out if args.out is not None else (first if first.is_dir() else first.parent) / "report"
+    )
     summary = write_report(
         args.dirs,
         out,

@@ -1,8 +1,10 @@
 """PNG figures of the report (matplotlib, drawn without pyplot on the Agg canvas).
 
 Per environment: the training curves (return vs frames) and the sample-dropout diagnostics over
-frames (SPEC section 5); per group of tasks: the aggregate intervals. Curves across seeds are
-interpolated onto a common frame grid, then averaged; the band is ± one sample std across seeds.
+frames (surrogate variance, its ratio to the baseline's, ratio range, ratio mean bias, kept
+fraction, ESPO's early-stop step); per group of tasks: the aggregate intervals and the performance
+profiles. Curves across seeds are interpolated onto a common frame grid, then averaged; the band is
+the 95% bootstrap interval of that mean (:data:`BAND_REPS` replicates, the seeds resampled).
 """
 
 from __future__ import annotations
@@ -13,19 +15,28 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_sd.report import stats
-from torchrl_sd.report.tables import Cells
+from torchrl_sd.report import prose, stats
+from torchrl_sd.report.aggregates import Profile
+from torchrl_sd.report.cells import Cells
 
 #: Points of the common frame grid of an environment.
 GRID_POINTS = 200
+#: Bootstrap replicates of a curve's band (at most: ``--reps`` when lower).
+BAND_REPS = 1000
 
-#: Diagnostic panels: title, metrics column(s), transform, y-scale.
-DIAGNOSTICS: tuple[tuple[str, tuple[str, ...], str, str], ...] = (
-    ("surrogate variance", ("surrogate_variance",), "identity", "log"),
-    ("log ratio range (max solid, min dashed)", ("ratio_max", "ratio_min"), "log", "linear"),
-    ("ratio mean bias  mean(r) - 1", ("ratio_mean_bias",), "identity", "linear"),
-    ("kept fraction", ("kept_fraction",), "identity", "linear"),
-    ("early stop step (ESPO)", ("early_stop_step",), "identity", "linear"),
+#: Diagnostic panels: title, metrics column(s), transform, y-scale, y label.
+DIAGNOSTICS: tuple[tuple[str, tuple[str, ...], str, str, str], ...] = (
+    ("surrogate variance", ("surrogate_variance",), "identity", "log", "variance"),
+    (
+        "log ratio range (max solid, min dashed)",
+        ("ratio_max", "ratio_min"),
+        "log",
+        "linear",
+        "log r",
+    ),
+    ("ratio mean bias  mean(r) - 1", ("ratio_mean_bias",), "identity", "linear", "mean(r) - 1"),
+    ("kept fraction", ("kept_fraction",), "identity", "linear", "fraction"),
+    ("early stop step (ESPO)", ("early_stop_step",), "identity", "linear", "step"),
 )
 
 
@@ -99,23 +110,40 @@ def seed_curves(
     return np.array(curves).reshape(len(curves), len(grid))
 
 
+def _band_reps(cells: Cells) -> int:
+    return min(cells.reps, BAND_REPS)
+
+
 def _draw(
     ax: Any,
     grid: np.ndarray,
-    curves: np.ndarray,
+    band: tuple[np.ndarray, np.ndarray, np.ndarray],
     color: Any,
     label: str | None,
-    band: bool = True,
     **kw: Any,
 ) -> bool:
-    if curves.size == 0 or not np.isfinite(curves).any():
+    """A mean curve and its band; ``band`` is ``(mean, low, high)`` on ``grid``."""
+    mean, low, high = band
+    if not np.isfinite(mean).any():
         return False
-    mean, std, _ = stats.mean_std_across(curves)
     marker = "o" if np.isfinite(mean).sum() < 2 else None  # a single point (e.g. one evaluation)
     ax.plot(grid, mean, color=color, label=label, linewidth=1.5, marker=marker, **kw)
-    if band and np.isfinite(std).any():
-        ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+    if np.isfinite(low).any():
+        ax.fill_between(grid, low, high, color=color, alpha=0.2, linewidth=0)
     return True
+
+
+def _mean_band(
+    cells: Cells, curves: np.ndarray, name: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if curves.size == 0:
+        empty = np.full(curves.shape[1:], np.nan)
+        return empty, empty, empty
+    return stats.bootstrap_mean_interval(curves, _band_reps(cells), cells.seed, name)
+
+
+def _legend_label(cells: Cells, env: str, label: str) -> str:
+    return f"{label} (n={len(cells.get(env, label).counted)})"
 
 
 def frames_label(frames: float) -> str:
@@ -151,10 +179,12 @@ def plot_returns(cells: Cells, env: str, path: Path) -> bool:
         grid = grids[column]
         for label in labels:
             curves = seed_curves(cells.get(env, label).counted, column, grid)
-            _draw(ax, grid, curves, colors[label], label)
+            band = _mean_band(cells, curves, f"{env}/{label}/{column}")
+            _draw(ax, grid, band, colors[label], _legend_label(cells, env, label))
         _frames_axis(ax)
-        ax.set_ylabel(column.replace("_", " "))
-        ax.set_title(f"{env}: {column.replace('_', ' ')} (mean ± std over seeds)", fontsize=9)
+        name = column.replace("_", " ")
+        ax.set_ylabel(name)
+        ax.set_title(prose.RETURNS_TITLE.format(env=env, column=name), fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     _space(fig, 1, title=False)
@@ -162,40 +192,67 @@ def plot_returns(cells: Cells, env: str, path: Path) -> bool:
     return True
 
 
+def _variance_ratio_lines(cells: Cells, env: str, labels: list[str]) -> list[tuple]:
+    """Per SD variant with its baseline on ``env``: its surrogate variance / the baseline's."""
+    grid = frame_grid(cells, env, "surrogate_variance")
+    lines = []
+    for variant, baseline in cells.ordered_pairs():
+        if variant not in labels or baseline not in labels:
+            continue
+        x = seed_curves(cells.get(env, variant).counted, "surrogate_variance", grid)
+        y = seed_curves(cells.get(env, baseline).counted, "surrogate_variance", grid)
+        if not (np.isfinite(x).any() and np.isfinite(y).any()):
+            continue
+        name = f"{env}/{variant}/{baseline}/variance_ratio"
+        band = stats.bootstrap_ratio_interval(x, y, _band_reps(cells), cells.seed, name)
+        lines.append((variant, grid, band))
+    return lines
+
+
 def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
-    """The diagnostics over frames, one panel each (panels without data are left out)."""
+    """The diagnostics over frames, one panel each (panels without data are left out).
+
+    The surrogate variance, which spans decades, is drawn on a log axis, and beside it each SD
+    variant's variance divided by its baseline's (1: the same variance), so that the variants can
+    be told apart from their baselines.
+    """
     labels = _env_labels(cells, env)
     colors = _colors(cells.labels)
     panels = []
-    for title, columns, transform, scale in DIAGNOSTICS:
+    for title, columns, transform, scale, ylabel in DIAGNOSTICS:
         lines = []
         for index, column in enumerate(columns):
             grid = frame_grid(cells, env, column)
             for label in labels:
                 curves = seed_curves(cells.get(env, label).counted, column, grid, transform)
                 if np.isfinite(curves).any():
-                    lines.append((label, index, grid, curves))
+                    name = f"{env}/{label}/{column}/{transform}"
+                    lines.append((label, index, grid, _mean_band(cells, curves, name)))
         if lines:
-            panels.append((title, scale, lines))
+            panels.append((title, scale, ylabel, lines))
+        if columns == ("surrogate_variance",):
+            ratios = _variance_ratio_lines(cells, env, labels)
+            if ratios:
+                lines = [(label, 0, grid, band) for label, grid, band in ratios]
+                panels.append((prose.VARIANCE_RATIO_TITLE, "ratio", "variant / baseline", lines))
     if not panels:
         return False
     ncols = min(3, len(panels))
     nrows = -(-len(panels) // ncols)
     fig = _figure(4.5 * ncols, 3.3 * nrows)
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
-    for ax, (title, scale, lines) in zip(axes, panels, strict=False):
-        low = min(np.nanmin(c) for *_, c in lines)
-        high = max(np.nanmax(c) for *_, c in lines)
-        log = scale == "log" and low > 0 and high / low > 10  # log scale when it spans a decade
-        for label, index, grid, curves in lines:
-            style = "-" if index == 0 else "--"
-            name = label if index == 0 else None
-            # a ± std band reaches below 0 on a log axis: none there
-            _draw(ax, grid, curves, colors[label], name, band=not log, linestyle=style)
-        if log:
+    for ax, (title, scale, ylabel, lines) in zip(axes, panels, strict=False):
+        low = min(np.nanmin(band[0]) for *_, band in lines)
+        if scale in ("log", "ratio") and low > 0:
             ax.set_yscale("log")
-            title += " (log scale, no band)"
+        if scale == "ratio":
+            ax.axhline(1.0, color="grey", linestyle=":", linewidth=1)
+        for label, index, grid, band in lines:
+            style = "-" if index == 0 else "--"
+            name = _legend_label(cells, env, label) if index == 0 else None
+            _draw(ax, grid, band, colors[label], name, linestyle=style)
         ax.set_title(title, fontsize=9)
+        ax.set_ylabel(ylabel, fontsize=8)
         _frames_axis(ax)
         ax.grid(alpha=0.3)
     # one legend for all panels: in the first empty slot, else in the first panel
@@ -206,7 +263,7 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
         axes[len(panels)].legend(handles, names, loc="center", fontsize=9, frameon=False)
     else:
         axes[0].legend(handles, names, fontsize=7)
-    fig.suptitle(f"{env}: diagnostics (mean ± std over seeds)", fontsize=10)
+    fig.suptitle(prose.DIAGNOSTICS_TITLE.format(env=env), fontsize=10)
     _space(fig, nrows)
     fig.savefig(path)
     return True
@@ -224,7 +281,8 @@ def plot_aggregates(rows: list[dict[str, Any]], group: str, path: Path) -> bool:
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     for ax, (title, panel_rows) in zip(axes, panels, strict=True):
         names = [
-            r["algo"] if r["metric"] == "iqm" else f"{r['algo']} > {r['baseline']}"
+            (r["algo"] if r["metric"] == "iqm" else f"{r['algo']} > {r['baseline']}")
+            + f" ({r['n_runs']} runs, {r['n_tasks']} tasks)"
             for r in panel_rows
         ]
         y = np.arange(len(panel_rows))
@@ -236,13 +294,47 @@ def plot_aggregates(rows: list[dict[str, Any]], group: str, path: Path) -> bool:
         ax.invert_yaxis()
         if title.startswith("P("):
             ax.axvline(0.5, color="grey", linestyle=":")
-        ax.set_title(f"{group}: {title}, 95% CI", fontsize=9)
+        ax.set_title(prose.AGGREGATES_FIGURE_TITLE.format(group=group, metric=title), fontsize=9)
         ax.grid(alpha=0.3, axis="x")
     fig.savefig(path)
     return True
 
 
-def write_figures(cells: Cells, aggregate: list[dict[str, Any]], out: Path) -> list[Path]:
+def plot_profiles(profiles: list[Profile], group: str, path: Path) -> bool:
+    """The performance profiles of one group of tasks, one curve per algorithm with its band."""
+    drawn = [profile for profile in profiles if profile.group == group]
+    if not drawn:
+        return False
+    colors = _colors([profile.label for profile in drawn])
+    fig = _figure(6.0, 4.0)
+    ax = fig.subplots()
+    for profile in drawn:
+        color = colors[profile.label]
+        name = f"{profile.label} ({profile.n_runs} runs, {profile.n_tasks} tasks)"
+        ax.step(profile.thresholds, profile.fraction, where="post", color=color, label=name)
+        ax.fill_between(
+            profile.thresholds,
+            profile.band_low,
+            profile.band_high,
+            step="post",
+            color=color,
+            alpha=0.2,
+            linewidth=0,
+        )
+    ax.set_xlabel(prose.PROFILE_XLABEL.format(normalisation=drawn[0].normalisation))
+    ax.set_ylabel(prose.PROFILE_YLABEL)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(prose.PROFILE_TITLE.format(group=group), fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    _space(fig, 1, title=False)
+    fig.savefig(path)
+    return True
+
+
+def write_figures(
+    cells: Cells, aggregate: list[dict[str, Any]], profiles: list[Profile], out: Path
+) -> list[Path]:
     """All figures into ``out``; returns the files written."""
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -254,5 +346,9 @@ def write_figures(cells: Cells, aggregate: list[dict[str, Any]], out: Path) -> l
     for group in dict.fromkeys(r["group"] for r in aggregate):
         path = out / f"aggregates_{slug(group)}.png"
         if plot_aggregates(aggregate, group, path):
+            written.append(path)
+    for group in dict.fromkeys(profile.group for profile in profiles):
+        path = out / f"profiles_{slug(group)}.png"
+        if plot_profiles(profiles, group, path):
             written.append(path)
     return written

@@ -1,12 +1,15 @@
-"""Finding and reading run directories (layout: :mod:`torchrl_sd.training.run_files`), tolerating bad ones.
+"""Finding and reading runs, tolerating bad ones: run directories and run records alike.
 
-A run whose files are missing or corrupt is loaded with its ``problems`` listed instead of raising,
-so that one bad run does not stop a report.
+A run is a run directory (layout: :mod:`torchrl_sd.training.run_files`) or a run record
+(:mod:`torchrl_sd.report.records`), which holds the same files and is read the same way. A run
+whose files are missing or corrupt is loaded with its ``problems`` listed instead of raising, so
+that one bad run does not stop a report.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -17,8 +20,14 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_sd.report.stats import final_return
-from torchrl_sd.training.run_files import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
+from torchrl_sd.report.records import is_record, read_record
+from torchrl_sd.training.run_files import (
+    CONFIG_FILE,
+    METRICS_FILE,
+    SUMMARY_FILE,
+    final_eval_return,
+    final_return,
+)
 
 #: The baseline of each algorithm name, used when a config has no ``algo.baseline``.
 BASELINES: dict[str, str] = {
@@ -50,18 +59,22 @@ def _natural_key(path: Path) -> list:
 
 
 def find_run_dirs(root: str | Path) -> list[Path]:
-    """The run directories under ``root`` (``root`` itself if it holds a ``config.yaml``).
+    """The runs under ``root``: run directories (holding a ``config.yaml``) and run records.
 
-    Searches at any depth; does not descend into a run directory, hidden directories (``.hydra``)
-    or ``wandb``/``checkpoints`` directories. Sorted with numbers in numeric order.
+    ``root`` itself when it is a run directory or a record. Searches at any depth; does not descend
+    into a run directory, hidden directories (``.hydra``) or ``wandb``/``checkpoints`` directories.
+    Sorted with numbers in numeric order.
     """
     root = Path(root)
+    if is_record(root):
+        return [root]
     found = []
     for dirpath, dirnames, filenames in os.walk(root):
         if CONFIG_FILE in filenames:
             found.append(Path(dirpath))
             dirnames[:] = []
             continue
+        found.extend(Path(dirpath) / name for name in filenames if is_record(name))
         dirnames[:] = [d for d in dirnames if not d.startswith(".") and d not in _SKIPPED_DIRS]
     return sorted(found, key=_natural_key)
 
@@ -102,11 +115,44 @@ def default_baseline(algo: str) -> str:
     return algo
 
 
-def load_config(path: Path) -> dict[str, Any]:
-    """A run's ``config.yaml`` as plain containers (interpolations resolved where they can be)."""
+class RunFiles:
+    """The files of a run, from its directory or from its record.
+
+    Args:
+        path: a run directory or a run record.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.record = read_record(path) if is_record(path) else None
+        self.path = path
+        #: The run's directory as the report names it (a record's: the one it was written from).
+        self.source = Path(self.record["source"]) if self.record else path
+
+    def text(self, name: str) -> str:
+        """The text of the run's file ``name``.
+
+        Raises:
+            FileNotFoundError: the run has no such file.
+        """
+        if self.record is None:
+            return (self.path / name).read_text()
+        text = self.record.get("files", {}).get(name)
+        if text is None:
+            raise FileNotFoundError(f"{self.path} holds no {name}")
+        return text
+
+    def exists(self, name: str) -> bool:
+        """Whether the run has the file ``name``."""
+        if self.record is None:
+            return (self.path / name).exists()
+        return self.record.get("files", {}).get(name) is not None
+
+
+def load_config(text: str) -> dict[str, Any]:
+    """A run's ``config.yaml`` text as plain containers (interpolations resolved where they can be)."""
     from omegaconf import OmegaConf
 
-    config = OmegaConf.load(path)
+    config = OmegaConf.create(text)
     try:
         container = OmegaConf.to_container(config, resolve=True)
     except Exception:  # an interpolation that cannot be resolved here (e.g. ${hydra:...})
@@ -132,8 +178,8 @@ def _parse_column(cells: list[str]) -> tuple[np.ndarray, int]:
     return values, bad
 
 
-def read_metrics_tolerant(path: Path) -> tuple[dict[str, np.ndarray], list[str]]:
-    """Columns of a ``metrics.csv`` as float arrays (NaN: empty or not a number) and warnings.
+def read_metrics_tolerant(text: str) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Columns of a ``metrics.csv`` text as float arrays (NaN: empty or not a number) and warnings.
 
     A last row with fewer cells than the header (a write cut short) is dropped.
 
@@ -142,11 +188,10 @@ def read_metrics_tolerant(path: Path) -> tuple[dict[str, np.ndarray], list[str]]
             no rows.
     """
     warnings = []
-    with open(path, newline="") as handle:
-        try:
-            rows = list(csv.reader(handle))
-        except csv.Error as error:
-            raise ValueError(f"metrics.csv is not CSV ({error})") from error
+    try:
+        rows = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as error:
+        raise ValueError(f"metrics.csv is not CSV ({error})") from error
     if not rows:
         raise ValueError("metrics.csv is empty")
     header, body = rows[0], [row for row in rows[1:] if row]
@@ -193,6 +238,8 @@ class Run:
     error: str | None = None
     #: ``summary.json`` as written by the run (empty when there is none)
     summary: dict[str, Any] = field(default_factory=dict)
+    #: The run record it was read from (``None`` for a run directory): ``machine``, ``git``, ...
+    record: dict[str, Any] | None = None
     final_return: float | None = None
     final_eval_return: float | None = None
     final_frames: float | None = None
@@ -240,13 +287,12 @@ def _label(algo: str, config: dict[str, Any], group_by: tuple[str, ...]) -> str:
     return f"{algo}[{','.join(parts)}]" if parts else algo
 
 
-def _read_status(run: Run) -> None:
-    path = run.path / SUMMARY_FILE
-    if not path.exists():
+def _read_status(run: Run, files: RunFiles) -> None:
+    if not files.exists(SUMMARY_FILE):
         run.status = UNFINISHED
         return
     try:
-        summary = json.loads(path.read_text())
+        summary = json.loads(files.text(SUMMARY_FILE))
         run.status = str(summary.get("status", INVALID))
         run.error = summary.get("error") or None
         run.summary = summary
@@ -256,11 +302,19 @@ def _read_status(run: Run) -> None:
 
 
 def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
-    """Read one run directory; never raises for bad files (they are listed in ``problems``)."""
-    run = Run(path=Path(path), status=INVALID)
-    _read_status(run)
+    """Read one run directory or record; never raises for bad files (listed in ``problems``).
+
+    A record's run is named by the directory it was written from, so that a report from records
+    reads like the report from the directories.
+    """
     try:
-        run.config = load_config(run.path / CONFIG_FILE)
+        files = RunFiles(Path(path))
+    except ValueError as error:
+        return Run(path=Path(path), status=INVALID, problems=[str(error)])
+    run = Run(path=files.source, status=INVALID, record=files.record)
+    _read_status(run, files)
+    try:
+        run.config = load_config(files.text(CONFIG_FILE))
     except Exception as error:
         run.problems.append(f"config.yaml unreadable ({type(error).__name__}: {error})")
         return run
@@ -279,7 +333,7 @@ def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
         run.warnings.append(f"seed {seed!r} is not an integer")
     run.label = _label(run.algo, run.config, group_by)
     try:
-        run.metrics, warnings = read_metrics_tolerant(run.path / METRICS_FILE)
+        run.metrics, warnings = read_metrics_tolerant(files.text(METRICS_FILE))
         run.warnings.extend(warnings)
     except FileNotFoundError:
         run.problems.append("metrics.csv missing")
@@ -299,9 +353,7 @@ def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
         run.warnings.append(
             f"summary.json final_return {logged:g} differs from the report's {run.final_return:g}"
         )
-    last_eval = float(run.column("eval_return")[-1])
-    if math.isfinite(last_eval):
-        run.final_eval_return = last_eval
+    run.final_eval_return = final_eval_return(run.column("eval_return"))
     frames = run.metrics["frames"][np.isfinite(run.metrics["frames"])]
     run.final_frames = float(frames[-1]) if len(frames) else None
     return run

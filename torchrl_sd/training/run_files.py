@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import csv
 import json
+import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +71,64 @@ SUMMARY_FIELDS: tuple[str, ...] = (
     "peak_rss_mib",
     "error",
 )
+
+
+#: How many ``train_return`` values the final return averages.
+FINAL_WINDOW = 10
+
+
+def _finite(values: Iterable[float | None]) -> list[float]:
+    return [float(v) for v in values if v is not None and math.isfinite(v)]
+
+
+def final_return(train_return: Iterable[float | None], window: int = FINAL_WINDOW) -> float | None:
+    r"""The final return of a run: the mean of the last ``window`` values of its ``train_return``.
+
+    .. math::
+
+        R_\text{final} = \frac{1}{k} \sum_{i=m-k+1}^{m} R_i, \qquad k = \min(\text{window}, m)
+
+    where :math:`R_1, \dots, R_m` are the rows of ``metrics.csv`` whose ``train_return`` has a
+    value (an empty, NaN or infinite cell is skipped: an iteration in which no episode ended).
+    ``summary.json``'s ``final_return`` and the report both use this definition.
+
+    Args:
+        train_return: the ``train_return`` column, one value (or ``None``) per iteration.
+        window: how many values the mean takes (at most).
+
+    Returns:
+        The mean, or ``None`` when no row has a value.
+
+    Examples:
+        >>> final_return([None, 1.0, 2.0, None, 4.0], window=2)
+        3.0
+        >>> final_return([None, float("nan")]) is None
+        True
+    """
+    if window < 1:
+        raise ValueError(f"window must be at least 1, got {window}")
+    values = _finite(train_return)[-window:]
+    return sum(values) / len(values) if values else None
+
+
+def final_eval_return(eval_return: Iterable[float | None]) -> float | None:
+    """The final evaluation return of a run: ``eval_return`` of the last row, if it has one.
+
+    An earlier evaluation is not taken instead: it was at fewer frames.
+
+    Args:
+        eval_return: the ``eval_return`` column, one value (or ``None``) per iteration.
+
+    Returns:
+        The last row's value, or ``None`` when it is empty, NaN or infinite.
+
+    Examples:
+        >>> final_eval_return([None, 5.0, 7.0]), final_eval_return([5.0, None])
+        (7.0, None)
+    """
+    values = list(eval_return)
+    last = values[-1] if values else None
+    return float(last) if last is not None and math.isfinite(last) else None
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, float | None]]:

@@ -1,0 +1,261 @@
+"""The runs grouped into cells (environment x algorithm), each SD variant paired with its baseline.
+
+:func:`build_cells` is the first step of every table and figure: it places the runs, orders the rows
+(environments) and columns (algorithm labels), and computes each cell's statistics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from torchrl_sd.report import stats
+from torchrl_sd.report.reference import env_key, paper_env_order
+from torchrl_sd.report.runs import FAMILIES, UNFINISHED, Run
+
+#: Order of the baseline groups in the tables (others follow alphabetically).
+BASELINE_ORDER: tuple[str, ...] = ("trpo", "ppo", "espo", "espo_mb")
+#: Order of the variants of one baseline by name prefix.
+VARIANT_PREFIXES: tuple[str, ...] = ("sd_", "lsd_", "rsd_")
+
+
+@dataclass
+class Cell:
+    """The runs of one algorithm (label) on one environment, and their statistics.
+
+    ``ci_low``/``ci_high`` bound the 95% bootstrap interval of the mean final return over the
+    counted runs (``None`` for fewer than 2 runs); ``eval_*`` are the same for the final
+    evaluation return.
+    """
+
+    env: str
+    family: str
+    label: str
+    baseline: str
+    runs: list[Run] = field(default_factory=list)
+    counted: list[Run] = field(default_factory=list)
+    mean: float | None = None
+    std: float | None = None
+    ci_low: float | None = None
+    ci_high: float | None = None
+    eval_mean: float | None = None
+    eval_std: float | None = None
+    eval_ci_low: float | None = None
+    eval_ci_high: float | None = None
+    n_eval: int = 0
+    n_failed: int = 0
+    n_unfinished: int = 0
+    frames_min: float | None = None
+    frames_max: float | None = None
+    better_than_baseline: bool | None = None
+    best_in_group: bool = False
+
+
+@dataclass
+class Cells:
+    """All cells, with the row (environment) and column (label) order and the pairing."""
+
+    cells: dict[tuple[str, str], Cell]
+    envs: list[str]
+    labels: list[str]
+    family: dict[str, str]
+    #: variant label -> the label of its baseline column
+    pairs: dict[str, str]
+    #: label -> the label heading its group of columns (the baseline, or itself)
+    group: dict[str, str]
+    include_unfinished: bool
+    notes: list[str]
+    #: bootstrap replicates and seed of every interval of the report
+    reps: int = 5000
+    seed: int = 0
+
+    def get(self, env: str, label: str) -> Cell | None:
+        """The cell of an environment and label, if any run has them."""
+        return self.cells.get((env, label))
+
+    def labels_in(self, family: str) -> list[str]:
+        """The labels with a run in ``family``, in column order."""
+        present = {label for (env, label) in self.cells if self.family[env] == family}
+        return [label for label in self.labels if label in present]
+
+    def envs_in(self, family: str) -> list[str]:
+        """The environments of ``family``, in row order."""
+        return [env for env in self.envs if self.family[env] == family]
+
+    def ordered_pairs(self) -> list[tuple[str, str]]:
+        """``(variant, baseline)`` label pairs in column order."""
+        return [(label, self.pairs[label]) for label in self.labels if label in self.pairs]
+
+    def families(self) -> list[str]:
+        """The families present, in report order."""
+        present = set(self.family.values())
+        return [f for f in FAMILIES if f in present] + sorted(present - set(FAMILIES))
+
+
+def mean_interval(
+    values: list[float], reps: int, seed: int, name: str
+) -> tuple[float | None, float | None]:
+    """The 95% bootstrap interval of the mean of ``values``; ``(None, None)`` for fewer than 2."""
+    if len(values) < 2:
+        return None, None
+    _, low, high = stats.bootstrap_mean_interval(values, reps=reps, seed=seed, name=name)
+    return float(low), float(high)
+
+
+def _env_sort_key(env: str, family: str) -> tuple:
+    family_index = FAMILIES.index(family) if family in FAMILIES else len(FAMILIES)
+    return (family_index, family, paper_env_order().get(env_key(env), 10**6), env)
+
+
+def _pair_labels(runs: list[Run]) -> tuple[dict[str, str], dict[str, str], list[str]]:
+    """variant label -> baseline label, label -> group head, and notes on unpaired variants."""
+    algo_of = {run.label: run.algo for run in runs}
+    base_of = {run.label: run.baseline for run in runs}
+    labels = set(algo_of)
+    pairs, notes = {}, []
+    for label in sorted(labels):
+        algo, baseline = algo_of[label], base_of[label]
+        if algo == baseline:
+            continue
+        suffix = label[len(algo) :]
+        candidates = [other for other in labels if algo_of[other] == baseline]
+        if baseline + suffix in labels:
+            pairs[label] = baseline + suffix
+        elif baseline in labels:
+            pairs[label] = baseline
+        elif len(candidates) == 1:
+            pairs[label] = candidates[0]
+        elif candidates:
+            notes.append(f"{label}: several {baseline} columns, so it is not paired with one")
+    group = {label: pairs.get(label, label) for label in labels}
+    return pairs, group, notes
+
+
+def _label_sort_key(label: str, group: dict[str, str], base_algo: dict[str, str]) -> tuple:
+    head = group[label]
+    head_algo = base_algo[head]
+    group_index = BASELINE_ORDER.index(head_algo) if head_algo in BASELINE_ORDER else 99
+    is_head = label == head
+    prefix_index = next(
+        (i for i, p in enumerate(VARIANT_PREFIXES) if label.startswith(p)), len(VARIANT_PREFIXES)
+    )
+    return (group_index, head, not is_head, prefix_index, label)
+
+
+def _differing_algo_keys(runs: list[Run]) -> list[str]:
+    """The ``algo.*`` config keys whose values differ between runs."""
+    if len(runs) < 2:
+        return []
+
+    def flatten(node: Any, prefix: str) -> dict[str, Any]:
+        if isinstance(node, dict):
+            out = {}
+            for key, value in node.items():
+                out.update(flatten(value, f"{prefix}.{key}"))
+            return out
+        return {prefix: repr(node)}
+
+    flats = [flatten(run.config.get("algo", {}), "algo") for run in runs]
+    keys = set().union(*flats)
+    return sorted(k for k in keys if len({flat.get(k) for flat in flats}) > 1)
+
+
+def _cell_statistics(cell: Cell, reps: int, seed: int) -> None:
+    finals = [r.final_return for r in cell.counted]
+    cell.mean, cell.std = stats.mean_std(finals)
+    cell.ci_low, cell.ci_high = mean_interval(finals, reps, seed, f"{cell.env}/{cell.label}")
+    evals = [r.final_eval_return for r in cell.counted if r.final_eval_return is not None]
+    cell.n_eval = len(evals)
+    cell.eval_mean, cell.eval_std = stats.mean_std(evals)
+    cell.eval_ci_low, cell.eval_ci_high = mean_interval(
+        evals, reps, seed, f"{cell.env}/{cell.label}/eval"
+    )
+    frames = [r.final_frames for r in cell.counted if r.final_frames is not None]
+    cell.frames_min, cell.frames_max = (min(frames), max(frames)) if frames else (None, None)
+
+
+def build_cells(
+    runs: list[Run], include_unfinished: bool = False, reps: int = 5000, seed: int = 0
+) -> Cells:
+    """Group the runs (those with a readable config) into cells and compute their statistics.
+
+    Args:
+        runs: the runs, as :func:`~torchrl_sd.report.runs.load_runs` reads them.
+        include_unfinished: count runs without ``summary.json``.
+        reps: bootstrap replicates of the intervals.
+        seed: seed of the bootstrap.
+
+    Examples:
+        >>> build_cells([]).labels
+        []
+    """
+    placed = [run for run in runs if run.label is not None and run.env is not None]
+    pairs, group, notes = _pair_labels(placed)
+    base_algo = {run.label: run.algo for run in placed}
+    family = {run.env: run.family for run in placed}
+    cells: dict[tuple[str, str], Cell] = {}
+    for run in placed:
+        key = (run.env, run.label)
+        if key not in cells:
+            baseline = pairs.get(run.label, run.label if run.algo == run.baseline else run.baseline)
+            cells[key] = Cell(env=run.env, family=run.family, label=run.label, baseline=baseline)
+        cell = cells[key]
+        cell.runs.append(run)
+        run.baseline_label = cell.baseline
+        if run.counted(include_unfinished):
+            cell.counted.append(run)
+        elif run.status != UNFINISHED:
+            cell.n_failed += 1
+        if run.status == UNFINISHED:
+            cell.n_unfinished += 1
+    for cell in cells.values():
+        _cell_statistics(cell, reps, seed)
+        seeds = [r.seed for r in cell.counted]
+        if len(set(seeds)) < len(seeds):
+            notes.append(f"{cell.env} / {cell.label}: a seed appears in more than one counted run")
+        differing = _differing_algo_keys(cell.counted)
+        if differing:
+            notes.append(
+                f"{cell.env} / {cell.label}: the runs differ in {', '.join(differing)}; "
+                "they are pooled (split them with --group-by KEY)"
+            )
+    for cell in cells.values():
+        other = cells.get((cell.env, cell.baseline))
+        if cell.label != cell.baseline and other is not None:
+            if cell.mean is not None and other.mean is not None:
+                cell.better_than_baseline = cell.mean > other.mean
+    envs = sorted(family, key=lambda env: _env_sort_key(env, family[env]))
+    labels = sorted(group, key=lambda label: _label_sort_key(label, group, base_algo))
+    _mark_best(cells, envs, labels, group)
+    return Cells(cells, envs, labels, family, pairs, group, include_unfinished, notes, reps, seed)
+
+
+def _mark_best(
+    cells: dict[tuple[str, str], Cell], envs: list[str], labels: list[str], group: dict[str, str]
+) -> None:
+    """Mark, per environment and group of columns, the cell(s) with the highest mean."""
+    for env in envs:
+        for head in dict.fromkeys(group[label] for label in labels):
+            members = [
+                cells[(env, label)]
+                for label in labels
+                if group[label] == head
+                and (env, label) in cells
+                and cells[(env, label)].mean is not None
+            ]
+            if len(members) < 2:
+                continue
+            best = max(cell.mean for cell in members)
+            for cell in members:
+                cell.best_in_group = cell.mean == best
+
+
+def counted_by_task(cells: Cells, envs: list[str]) -> dict[str, dict[str, list[float]]]:
+    """label -> env -> raw final returns of the counted runs."""
+    out: dict[str, dict[str, list[float]]] = {}
+    for env in envs:
+        for label in cells.labels:
+            cell = cells.get(env, label)
+            if cell is not None and cell.counted:
+                out.setdefault(label, {})[env] = [r.final_return for r in cell.counted]
+    return out

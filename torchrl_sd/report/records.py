@@ -1,0 +1,168 @@
+"""Run records: one compressed file per finished run, which the report reads like its directory.
+
+A record keeps, verbatim, the three files of a run directory that the report reads
+(``config.yaml``, ``summary.json``, ``metrics.csv``), the path the run had, and what the machine
+that wrote the record was: its CPU model, core count and platform, and the git commit of the
+checkout it was written from. Written on the machine that ran the sweep, it says which machine ran
+which runs. A record is a gzip-compressed JSON object, named ``<run>.run.json.gz``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import gzip
+import json
+import os
+import platform
+import re
+import subprocess
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from torchrl_sd.training.run_files import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
+
+RECORD_SUFFIX = ".run.json.gz"
+RECORD_FORMAT = "torchrl_sd run record"
+RECORD_VERSION = 1
+#: The files of a run directory kept in a record.
+RECORD_FILES: tuple[str, ...] = (CONFIG_FILE, SUMMARY_FILE, METRICS_FILE)
+#: Above this size the archive warns: a record should stay a few hundred kB.
+RECORD_SIZE_WARNING = 500 * 1024
+
+
+def is_record(path: str | Path) -> bool:
+    """Whether ``path`` names a run record (by its suffix).
+
+    Examples:
+        >>> is_record("runs/algo=ppo,seed=0.run.json.gz"), is_record("runs/config.yaml")
+        (True, False)
+    """
+    return str(path).endswith(RECORD_SUFFIX)
+
+
+def cpu_model() -> str:
+    """The CPU model: ``model name`` of ``/proc/cpuinfo``, else ``platform.processor()``."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine_description() -> dict[str, Any]:
+    """The machine writing a record: CPU model, logical cores, platform (no host name)."""
+    return {
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+    }
+
+
+def git_commit(path: Path) -> dict[str, Any] | None:
+    """The commit of the git checkout holding ``path`` and whether it has changes; ``None`` if none."""
+    where = path if path.is_dir() else path.parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(where), *args], capture_output=True, text=True, check=True, timeout=30
+        ).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": dirty}
+
+
+def make_record(run_dir: Path) -> dict[str, Any]:
+    """The record of a run directory (its files as text; a file it lacks is ``None``)."""
+    files: dict[str, str | None] = {}
+    for name in RECORD_FILES:
+        path = run_dir / name
+        files[name] = path.read_bytes().decode("utf-8", errors="replace") if path.exists() else None
+    return {
+        "format": RECORD_FORMAT,
+        "version": RECORD_VERSION,
+        "source": str(run_dir),
+        "files": files,
+        "machine": machine_description(),
+        "git": git_commit(run_dir),
+        "archived_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def read_record(path: str | Path) -> dict[str, Any]:
+    """A record as written by :func:`write_record`.
+
+    Raises:
+        ValueError: the file is not a run record (or of a newer version).
+    """
+    try:
+        record = json.loads(gzip.decompress(Path(path).read_bytes()))
+    except (OSError, EOFError, ValueError) as error:
+        raise ValueError(f"{path}: not a run record ({error})") from error
+    if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT:
+        raise ValueError(f"{path}: not a run record (no format {RECORD_FORMAT!r})")
+    if record.get("version", 0) > RECORD_VERSION:
+        raise ValueError(f"{path}: record version {record['version']} is newer than this report's")
+    return record
+
+
+def write_record(record: dict[str, Any], path: Path) -> int:
+    """Write ``record`` compressed to ``path`` (through a rename); returns its size in bytes."""
+    data = gzip.compress(json.dumps(record, sort_keys=True).encode(), compresslevel=9, mtime=0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_bytes(data)
+    os.replace(temporary, path)
+    return len(data)
+
+
+def record_name(run_dir: Path, root: Path) -> str:
+    """The file name of a run's record: its path below ``root``, ``/`` as ``__``, made safe.
+
+    Examples:
+        >>> record_name(Path("multirun/a/algo=ppo,seed=0"), Path("multirun"))
+        'a__algo=ppo,seed=0.run.json.gz'
+        >>> record_name(Path("runs/my run"), Path("runs/my run"))
+        'my_run.run.json.gz'
+    """
+    relative = run_dir.relative_to(root) if run_dir != root else Path(run_dir.name)
+    name = "__".join(relative.parts) or "run"
+    return re.sub(r"[^A-Za-z0-9._=,+-]+", "_", name) + RECORD_SUFFIX
+
+
+def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int]], list[str]]:
+    """Write a record of every finished run (with ``summary.json``) under ``roots`` into ``to``.
+
+    Returns:
+        The records written with their sizes, and notes (runs skipped, large records).
+
+    Raises:
+        ValueError: two runs would get the same record name.
+    """
+    from torchrl_sd.report.runs import find_run_dirs
+
+    written, notes, names = [], [], {}
+    for root in map(Path, roots):
+        for run_dir in find_run_dirs(root):
+            if is_record(run_dir):
+                notes.append(f"{run_dir}: already a record, skipped")
+                continue
+            if not (run_dir / SUMMARY_FILE).exists():
+                notes.append(f"{run_dir}: unfinished (no {SUMMARY_FILE}), not archived")
+                continue
+            name = record_name(run_dir, root)
+            if name in names:
+                raise ValueError(f"{run_dir} and {names[name]} both give the record name {name}")
+            names[name] = run_dir
+            size = write_record(make_record(run_dir), to / name)
+            written.append((to / name, size))
+            if size > RECORD_SIZE_WARNING:
+                notes.append(f"{to / name}: {size / 1024:.0f} kB, more than a record should hold")
+    return written, notes

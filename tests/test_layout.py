@@ -78,7 +78,10 @@ def test_report_imports_without_torch():
     out = run_python(
         "import sys\n"
         "import torchrl_sd.report\n"
-        "from torchrl_sd.report import cli, plots, runs, stats, tables, reference\n"
+        "from torchrl_sd.report import aggregates, cells, cli, diagnostics, formatting\n"
+        "from torchrl_sd.report import paper_comparison, plots, prose, records, reference\n"
+        "from torchrl_sd.report import results, runs, stats\n"
+        "import rliable.library, rliable.metrics\n"
         "print('torch' in sys.modules, 'tensordict' in sys.modules)\n"
     )
     assert out.split() == ["False", "False"]

@@ -22,7 +22,7 @@ from torchrl_sd.report.reference import (
     read_packaged_text,
 )
 from torchrl_sd.report.runs import find_run_dirs, load_run
-from torchrl_sd.training.run_files import METRIC_COLUMNS
+from torchrl_sd.training.run_files import METRIC_COLUMNS, final_eval_return, final_return
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -152,8 +152,37 @@ def test_final_return_definition(tmp_path: Path):
     summary = json.loads((run.path / "summary.json").read_text()) | {"final_return": 100.0}
     (run.path / "summary.json").write_text(json.dumps(summary))
     assert "differs from the report's 123" in load_run(run.path).warnings[0]
-    assert stats.final_return([None, 100.0, *range(10), None]) == pytest.approx(4.5)
-    assert stats.final_return([1.0, float("nan"), 3.0]) == 2.0
+    assert final_return([None, 100.0, *range(10), None]) == pytest.approx(4.5)
+    assert final_return([1.0, float("nan"), 3.0, float("inf")]) == 2.0
+    assert final_return([None]) is None
+    with pytest.raises(ValueError, match="window must be at least 1, got 0"):
+        final_return([1.0], window=0)
+
+
+def test_final_eval_return_is_the_last_row():
+    assert final_eval_return([None, 5.0, 7.0]) == 7.0
+    assert final_eval_return([5.0, None]) is None  # an earlier evaluation is at fewer frames
+    assert final_eval_return([5.0, float("nan")]) is None
+    assert final_eval_return([]) is None
+
+
+def test_train_summary_uses_the_shared_definitions():
+    """recipes/train.py's summary.json and the report: one definition of the final returns."""
+    import ast
+
+    tree = ast.parse((REPO / "recipes" / "train.py").read_text())
+    function = next(
+        node
+        for node in ast.walk(tree)
+        if isinstance(node, ast.FunctionDef) and node.name == "final_summary"
+    )
+    called = {
+        node.func.id
+        for node in ast.walk(function)
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+    }
+    assert {"final_return", "final_eval_return"} <= called
+    assert not any(isinstance(node, ast.Slice) for node in ast.walk(function))  # no own window
 
 
 # ----------------------------------------------------------------------------- results table
@@ -192,12 +221,21 @@ def test_better_of_pair_marked(report: Path):
     text = (report / "results.md").read_text()
     cheetah = next(line for line in text.splitlines() if line.startswith("| HalfCheetah-v5"))
     dog = next(line for line in text.splitlines() if line.startswith("| dog-run"))
-    # columns: env | ppo | sd_ppo; the better one is bold
-    assert cheetah.split(" | ")[1].startswith("1133 ± 153")
-    assert cheetah.split(" | ")[2].startswith("**1500 ± 100**")
-    assert dog.split(" | ")[1].startswith("**220.0 ± 20.0**")
-    assert dog.split(" | ")[2].startswith("160.0 ± 10.0")
-    assert "Final return" in text and "last 10 rows" in text
+    # columns: env | ppo | sd_ppo; the better one is bold; mean [95% interval] (n=seeds)
+    # with 3 seeds each extreme resample (all three runs the lowest) has probability 1/27 > 2.5%,
+    # so the percentile interval is [min, max]
+    assert cheetah.split(" | ")[1] == "1133 [1000, 1300] (n=3, 1 unfinished)"
+    assert cheetah.split(" | ")[2] == "**1500** [1400, 1600] (n=3) |"
+    assert dog.split(" | ")[1] == "**220.0** [200.0, 240.0] (n=3, 1 failed)"
+    assert dog.split(" | ")[2] == "160.0 [150.0, 170.0] (n=3, 1 failed) |"
+    assert "Final return" in text and "last 10 rows" in text and "95% bootstrap" in text
+
+
+@pytest.mark.parametrize(("env", "algo"), list(FINAL))
+def test_results_interval_is_min_max_for_three_seeds(report: Path, env: str, algo: str):
+    row = result(report, env, algo)
+    finals = FINAL[(env, algo)]
+    assert (float(row["ci_low"]), float(row["ci_high"])) == (min(finals), max(finals))
 
 
 def test_failed_unfinished_and_corrupt_runs_are_marked(report: Path):
@@ -209,7 +247,7 @@ def test_failed_unfinished_and_corrupt_runs_are_marked(report: Path):
     assert "## Runs not counted" in text
     assert "loss is NaN" in text and "unfinished (no summary.json)" in text
     assert "metrics.csv has no frames/train_return column" in text
-    assert "(1 failed)" in text and "(1 unfinished)" in text
+    assert "(n=3, 1 failed)" in text and "(n=3, 1 unfinished)" in text
     assert "the last row is cut short, dropped" in text
     runs = read_csv(report / "runs.csv")
     assert len(runs) == 15 and sum(row["counted"] == "true" for row in runs) == 12
@@ -254,31 +292,146 @@ def test_group_by_splits_columns(tmp_path: Path):
 # ----------------------------------------------------------------------------- statistics
 
 
+def iqm_estimate(values: list[float]) -> float:
+    return stats.aggregate_interval({"task": values}, "iqm", reps=10)[0]
+
+
 def test_iqm_by_hand():
     # 8 values: drop the lowest 2 and the highest 2, mean of 3, 4, 5, 6
-    assert stats.iqm([7.0, 1.0, 100.0, 3.0, 5.0, 2.0, 6.0, 4.0]) == pytest.approx(4.5)
+    assert iqm_estimate([7.0, 1.0, 100.0, 3.0, 5.0, 2.0, 6.0, 4.0]) == pytest.approx(4.5)
     # 5 values: floor(5/4) = 1 dropped at each end: mean of 2, 3, 4
-    assert stats.iqm([1.0, 2.0, 3.0, 4.0, 50.0]) == pytest.approx(3.0)
-    rows = np.array([[1.0, 2.0, 3.0, 4.0], [10.0, 0.0, 0.0, 10.0]])
-    assert stats.iqm(rows, axis=-1).tolist() == [2.5, 5.0]
+    assert iqm_estimate([1.0, 2.0, 3.0, 4.0, 50.0]) == pytest.approx(3.0)
+    # pooled over tasks: 1..8 over two tasks, the middle four 3, 4, 5, 6
+    pooled = {"a": [1.0, 8.0, 2.0], "b": [7.0, 3.0, 6.0, 4.0, 5.0]}
+    assert stats.aggregate_interval(pooled, "iqm", reps=10)[0] == pytest.approx(4.5)
+
+
+def test_mean_and_median_of_task_means_by_hand():
+    scores = {"a": [0.0, 1.0], "b": [4.0], "c": [2.0, 2.0, 8.0]}  # task means 0.5, 4, 4
+    mean = stats.aggregate_interval(scores, "mean_of_task_means", reps=10)[0]
+    assert mean == pytest.approx((0.5 + 4.0 + 4.0) / 3)
+    assert stats.aggregate_interval(scores, "median_of_task_means", reps=10)[0] == 4.0
+    assert stats.aggregate_interval(scores, "median", reps=10)[0] == 2.0  # pooled: 0 1 2 2 4 8
+    with pytest.raises(ValueError, match="unknown statistic 'mode'"):
+        stats.aggregate_interval(scores, "mode")
 
 
 def test_probability_of_improvement_by_hand():
     # pairs: (1,2) 0, (1,2) 0, (2,2) .5, (2,2) .5, (3,2) 1, (3,2) 1 -> 3 / 6
-    assert stats.probability_of_improvement([1.0, 2.0, 3.0], [2.0, 2.0]) == 0.5
+    one_task = stats.probability_of_improvement({"a": [1.0, 2.0, 3.0]}, {"a": [2.0, 2.0]}, reps=10)
+    assert one_task[0] == 0.5
     # (3,1) 1, (3,3) .5, (4,1) 1, (4,3) 1 -> 3.5 / 4
-    assert stats.probability_of_improvement([3.0, 4.0], [1.0, 3.0]) == 0.875
+    assert (
+        stats.probability_of_improvement({"a": [3.0, 4.0]}, {"a": [1.0, 3.0]}, reps=10)[0] == 0.875
+    )
     x, y = {"a": [3.0, 4.0], "b": [0.0]}, {"a": [1.0, 3.0], "b": [1.0], "c": [5.0]}
-    assert stats.average_probability_of_improvement(x, y) == pytest.approx((0.875 + 0.0) / 2)
-    estimate, low, high, n_tasks = stats.probability_of_improvement_ci(x, y, reps=2000)
-    assert (estimate, n_tasks) == (pytest.approx(0.4375), 2)
+    estimate, low, high, n_tasks = stats.probability_of_improvement(x, y, reps=500)
+    assert (estimate, n_tasks) == (pytest.approx((0.875 + 0.0) / 2), 2)
     assert 0.0 <= low <= estimate <= high <= 0.5
+    with pytest.raises(ValueError, match="no task with scores for both"):
+        stats.probability_of_improvement({"a": [1.0]}, {"b": [1.0]})
 
 
 def test_stratified_bootstrap_keeps_strata():
     scores = {"a": [0.0, 0.0, 0.0], "b": [1.0]}
-    estimate, low, high = stats.stratified_bootstrap_ci(scores, stats.AGGREGATE_STATISTICS["mean"])
+    estimate, low, high = stats.aggregate_interval(scores, "mean", reps=200)
     assert (estimate, low, high) == (0.25, 0.25, 0.25)  # every replicate: 3 zeros and a one
+
+
+def test_aggregate_intervals_are_reproducible_and_leave_numpy_alone():
+    scores = {"a": [0.1, 0.5, 0.9, 0.3, 0.7, 0.15], "b": [0.2, 0.4, 0.25, 0.35, 0.05]}
+    np.random.seed(7)
+    expected_next = np.random.random()
+    np.random.seed(7)
+    first = stats.aggregate_interval(scores, "iqm", reps=300, seed=3, name="x")
+    assert np.random.random() == expected_next  # the global generator is restored
+    assert stats.aggregate_interval(scores, "iqm", reps=300, seed=3, name="x") == first
+    assert stats.aggregate_interval(scores, "iqm", reps=300, seed=3, name="y") != first
+
+
+# Fixed data set, and the numbers the report's own (vectorised NumPy) estimators gave on it before
+# the report used rliable: 100,000 stratified-bootstrap replicates each.
+FIXED_X = {"a": [0.1, 0.4, 0.35, 0.8, 0.6], "b": [0.9, 0.7, 0.75, 0.2, 0.5], "c": [0.3, 0.3, 0.55]}
+FIXED_X["c"] += [0.45, 0.65]
+FIXED_Y = {"a": [0.2, 0.25, 0.3, 0.5, 0.1], "b": [0.6, 0.65, 0.4, 0.3, 0.7], "c": [0.3, 0.2]}
+FIXED_Y["c"] += [0.5, 0.35, 0.4]
+HAND_WRITTEN = {
+    "iqm": (0.5, 0.3722222222222222, 0.6277777777777778),
+    "mean": (0.5033333333333333, 0.3966666666666666, 0.6066666666666668),
+    "median": (0.5, 0.35, 0.65),
+}
+HAND_WRITTEN_POI = (0.6933333333333334, 0.48, 0.88)
+
+
+@pytest.mark.parametrize("metric", list(HAND_WRITTEN))
+def test_rliable_agrees_with_the_former_hand_written_estimators(metric: str):
+    estimate, low, high = stats.aggregate_interval(FIXED_X, metric, reps=2000, name=metric)
+    assert estimate == pytest.approx(HAND_WRITTEN[metric][0], abs=1e-12)
+    # the intervals: the same bootstrap, other random numbers (Monte Carlo error about 0.01)
+    assert (low, high) == pytest.approx(HAND_WRITTEN[metric][1:], abs=0.02)
+
+
+def test_rliable_probability_of_improvement_agrees_with_the_former_one():
+    estimate, low, high, _ = stats.probability_of_improvement(FIXED_X, FIXED_Y, reps=1000)
+    assert estimate == pytest.approx(HAND_WRITTEN_POI[0], abs=1e-12)
+    assert (low, high) == pytest.approx(HAND_WRITTEN_POI[1:], abs=0.03)
+
+
+def test_bootstrap_mean_interval_agrees_with_rliable():
+    """The vectorised one-task bootstrap of the tables and curves against rliable's."""
+    from rliable import library
+
+    values = np.array(FIXED_X["a"] + FIXED_Y["b"])
+    mean, low, high = stats.bootstrap_mean_interval(values, reps=20000)
+    with stats.seeded_global_numpy(0, "check"):
+        point, interval = library.get_interval_estimates(
+            {"a": values[:, None]}, lambda s: np.array([s.mean()]), reps=4000
+        )
+    assert float(mean) == pytest.approx(float(point["a"][0]))
+    assert (float(low), float(high)) == pytest.approx(np.ravel(interval["a"]).tolist(), abs=0.02)
+
+
+def test_bootstrap_mean_interval_by_hand():
+    # three runs: each extreme resample (the lowest three times) has probability 1/27 > 2.5%
+    assert [float(v) for v in stats.bootstrap_mean_interval([1.0, 5.0, 3.0], reps=20000)] == [
+        3.0,
+        1.0,
+        5.0,
+    ]
+    # two runs 0 and 2: resample means 0, 1, 2 with probability 1/4, 1/2, 1/4 -> [0, 2]
+    mean, low, high = stats.bootstrap_mean_interval([0.0, 2.0], reps=4000)
+    assert (float(mean), float(low), float(high)) == (1.0, 0.0, 2.0)
+    # columns, NaN skipped: a column without any value gives NaN
+    curves = np.array([[1.0, np.nan], [3.0, np.nan]])
+    mean, low, high = stats.bootstrap_mean_interval(curves, reps=100)
+    assert mean[0] == 2.0 and np.isnan(mean[1]) and np.isnan(low[1])
+    with pytest.raises(ValueError, match=r"got \(0,\)"):
+        stats.bootstrap_mean_interval([])
+
+
+def test_bootstrap_ratio_interval_by_hand():
+    x = np.array([[2.0, 6.0], [2.0, 6.0]])
+    y = np.array([[1.0, 2.0], [1.0, 4.0]])  # means 1 and 3
+    ratio, low, high = stats.bootstrap_ratio_interval(x, y, reps=4000)
+    assert ratio.tolist() == [2.0, 2.0]
+    # column 1: y resamples (2, 2), (2, 4)/(4, 2), (4, 4) with means 2, 3, 4 -> ratios 3, 2, 1.5
+    assert (low.tolist(), high.tolist()) == ([2.0, 1.5], [2.0, 3.0])
+    with pytest.raises(ValueError, match="alike"):
+        stats.bootstrap_ratio_interval(x, y[:, :1])
+
+
+def test_performance_profile_by_hand_and_as_rliable():
+    from rliable import library
+
+    taus = np.array([0.0, 0.3, 0.6, 0.9])
+    scores = {"a": [0.2, 0.8], "b": [0.5, 0.5]}
+    # tau 0.3: a 1/2 above, b 2/2 -> 0.75; tau 0.6: a 1/2, b 0 -> 0.25
+    profile, low, high = stats.performance_profile(scores, taus, reps=200)
+    assert profile.tolist() == [1.0, 0.75, 0.25, 0.0]
+    assert np.all(low <= profile) and np.all(profile <= high)
+    matrix = np.array([scores["a"], scores["b"]]).T  # (runs, tasks), as rliable takes them
+    theirs, _ = library.create_performance_profile({"x": matrix}, taus, reps=20)
+    assert profile.tolist() == pytest.approx(theirs["x"].tolist())
 
 
 def aggregate(report: Path, group: str, metric: str, algo: str) -> dict[str, str]:
@@ -316,9 +469,12 @@ def test_aggregates_by_hand(report: Path):
     assert "IQM" in (report / "aggregates.md").read_text()
 
 
-def test_aggregates_are_deterministic(sweep: Path, report: Path, tmp_path: Path):
-    assert main([str(sweep), "--out", str(tmp_path), "--reps", "1000", "--no-figures"]) == 0
-    assert (tmp_path / "aggregates.csv").read_text() == (report / "aggregates.csv").read_text()
+def test_aggregates_are_deterministic(sweep: Path, tmp_path: Path):
+    for out in ("first", "second"):
+        args = [str(sweep), "--out", str(tmp_path / out), "--reps", "100", "--no-figures"]
+        assert main(args) == 0
+    first, second = ((tmp_path / out / "aggregates.csv").read_text() for out in ("first", "second"))
+    assert first == second
 
 
 # ----------------------------------------------------------------------------- Atari
@@ -359,6 +515,8 @@ def test_figures_written(report: Path):
         "dog-run_diagnostics.png",
         "aggregates_mujoco.png",
         "aggregates_all.png",
+        "profiles_mujoco.png",
+        "profiles_mujoco_dmc.png",
     ]
     for name in expected:
         data = (figures / name).read_bytes()
@@ -373,10 +531,12 @@ def test_curve_grid_interpolation():
             stats.interpolate_on_grid([0, 10, 10], [2.0, 0.0, 12.0], grid),  # repeated frame
         ]
     )
-    mean, std, count = stats.mean_std_across(curves)
+    assert curves[0].tolist()[:3] == [0.0, 5.0, 10.0] and np.isnan(curves[0, 3])
+    assert curves[1].tolist()[:3] == [2.0, 7.0, 12.0]
+    mean, low, high = stats.bootstrap_mean_interval(curves, reps=4000)
     assert mean[:3].tolist() == [1.0, 6.0, 11.0] and np.isnan(mean[3])
-    assert std[0] == pytest.approx(np.std([0.0, 2.0], ddof=1))
-    assert count.tolist() == [2, 2, 2, 0]
+    # point 0: runs 0 and 2, resample means 0, 1, 2 -> the band is [0, 2]
+    assert (low[0], high[0]) == (0.0, 2.0)
 
 
 def test_paper_comparison(report: Path):
@@ -441,14 +601,89 @@ def test_diagnostics_by_hand(report: Path):
     assert float(row["kept_fraction_mean"]) == pytest.approx(0.9)
     assert row["early_stop_step_mean"] == ""  # never logged
     text = (report / "diagnostics.md").read_text()
-    assert "## HalfCheetah-v5" in text and "| sd_ppo | 3 | 0.65 ± 0" in text
+    assert float(row["surrogate_variance_ci_low"]) == pytest.approx(0.65)  # equal over seeds
+    assert "## HalfCheetah-v5" in text and "| sd_ppo | 3 | 0.65 [0.65, 0.65] |" in text
 
 
 def test_run_diagnostic_skips_non_finite(tmp_path: Path):
-    from torchrl_sd.report.tables import run_diagnostic
+    from torchrl_sd.report.diagnostics import run_diagnostic
 
     path = write_run(tmp_path / "r", "HalfCheetah-v5", "sd_ppo", 0, 100.0)
     run = load_run(path)
     run.metrics["ratio_max"] = np.array([np.e, np.inf, np.e**3, np.nan])
     assert run_diagnostic(run, "log_ratio_max") == pytest.approx(2.0)
     assert run_diagnostic(run, "early_stop_step") is None
+
+
+# ----------------------------------------------------------------------------- run records
+
+
+def report_files(out: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+def test_report_from_records_equals_report_from_runs(tmp_path: Path):
+    """Archive finished runs, delete them, report from the records: the same report."""
+    import shutil
+
+    runs = tmp_path / "sweep"
+    for seed, final in enumerate([10.0, 20.0, 30.0]):
+        write_run(runs / f"algo=ppo,seed={seed}", "dog-run", "ppo", seed, final, eval_return=final)
+        write_run(runs / f"algo=sd_ppo,seed={seed}", "dog-run", "sd_ppo", seed, final + 5.0)
+    write_run(runs / "algo=sd_ppo,seed=9", "dog-run", "sd_ppo", 9, 1.0, status="failed")
+    summary = json.loads((runs / "algo=ppo,seed=0" / "summary.json").read_text())
+    (runs / "algo=ppo,seed=0" / "summary.json").write_text(
+        json.dumps(summary | {"wall_time": 12.5})
+    )
+    args = ["--reps", "50"]
+    assert main([str(runs), "--out", str(tmp_path / "from_runs"), *args]) == 0
+    records = tmp_path / "docs" / "results" / "sweep" / "runs"
+    assert main(["archive", str(runs), "--to", str(records)]) == 0
+    names = sorted(p.name for p in records.iterdir())
+    assert len(names) == 7 and "algo=ppo,seed=0.run.json.gz" in names
+    assert all(p.stat().st_size < 5000 for p in records.iterdir())  # compressed, compact
+    shutil.rmtree(runs)
+    assert main([str(records), "--out", str(tmp_path / "from_records"), *args]) == 0
+    from_runs = report_files(tmp_path / "from_runs")
+    from_records = report_files(tmp_path / "from_records")
+    assert sorted(from_runs) == sorted(from_records)
+    for name in from_runs:
+        if name != "runs.csv":
+            assert from_records[name] == from_runs[name], name
+    # runs.csv: the same but for the machine and the commit, which only records know
+    rows_runs = read_csv(tmp_path / "from_runs" / "runs.csv")
+    rows_records = read_csv(tmp_path / "from_records" / "runs.csv")
+    drop = ("machine", "commit")
+    assert [{k: v for k, v in r.items() if k not in drop} for r in rows_records] == [
+        {k: v for k, v in r.items() if k not in drop} for r in rows_runs
+    ]
+    assert all(r["machine"] == "" for r in rows_runs)
+    from torchrl_sd.report.records import cpu_model
+
+    assert all(r["machine"] == cpu_model() != "" for r in rows_records)
+    first = next(r for r in rows_records if r["path"].endswith("algo=ppo,seed=0"))
+    assert first["wall_time"] == "12.5"
+
+
+def test_archive_skips_unfinished_and_refuses_name_clashes(tmp_path: Path, capsys):
+    write_run(tmp_path / "a" / "run", "dog-run", "ppo", 0, 1.0)
+    write_run(tmp_path / "a" / "busy", "dog-run", "ppo", 1, 1.0, status=None)
+    assert main(["archive", str(tmp_path / "a"), "--to", str(tmp_path / "records")]) == 0
+    assert "busy: unfinished (no summary.json), not archived" in capsys.readouterr().err
+    assert [p.name for p in (tmp_path / "records").iterdir()] == ["run.run.json.gz"]
+    write_run(tmp_path / "b" / "run", "dog-run", "ppo", 2, 1.0)
+    args = ["archive", str(tmp_path / "a"), str(tmp_path / "b"), "--to", str(tmp_path / "r2")]
+    assert main(args) == 2
+    assert "both give the record name run.run.json.gz" in capsys.readouterr().err
+
+
+def test_corrupt_record_is_listed_not_fatal(tmp_path: Path):
+    write_run(tmp_path / "runs" / "good", "dog-run", "ppo", 0, 1.0)
+    assert main(["archive", str(tmp_path / "runs"), "--to", str(tmp_path / "records")]) == 0
+    (tmp_path / "records" / "bad.run.json.gz").write_bytes(b"not gzip")
+    run = load_run(tmp_path / "records" / "bad.run.json.gz")
+    assert run.status == "invalid" and "not a run record" in run.problems[0]
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "records"), "--out", str(out), "--no-figures", "--reps", "10"]) == 0
+    assert "not a run record" in (out / "results.md").read_text()
+    assert result(out, "dog-run", "ppo")["n_seeds"] == "1"

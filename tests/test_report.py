@@ -307,11 +307,11 @@ def test_iqm_by_hand():
 
 
 def test_mean_and_median_of_task_means_by_hand():
-    scores = {"a": [0.0, 1.0], "b": [4.0], "c": [2.0, 2.0, 8.0]}  # task means 0.5, 4, 4
+    scores = {"a": [0.0, 1.0], "b": [4.0], "c": [2.0, 2.0, 11.0]}  # task means 0.5, 4, 5
     mean = stats.aggregate_interval(scores, "mean_of_task_means", reps=10)[0]
-    assert mean == pytest.approx((0.5 + 4.0 + 4.0) / 3)
+    assert mean == pytest.approx((0.5 + 4.0 + 5.0) / 3)  # the pooled mean is 20 / 6
     assert stats.aggregate_interval(scores, "median_of_task_means", reps=10)[0] == 4.0
-    assert stats.aggregate_interval(scores, "median", reps=10)[0] == 2.0  # pooled: 0 1 2 2 4 8
+    assert stats.aggregate_interval(scores, "median", reps=10)[0] == 2.0  # pooled: 0 1 2 2 4 11
     with pytest.raises(ValueError, match="unknown statistic 'mode'"):
         stats.aggregate_interval(scores, "mode")
 
@@ -410,12 +410,13 @@ def test_bootstrap_mean_interval_by_hand():
 
 
 def test_bootstrap_ratio_interval_by_hand():
-    x = np.array([[2.0, 6.0], [2.0, 6.0]])
-    y = np.array([[1.0, 2.0], [1.0, 4.0]])  # means 1 and 3
+    x = np.array([[2.0, 4.0], [2.0, 8.0]])
+    y = np.array([[1.0, 2.0], [1.0, 4.0]])
     ratio, low, high = stats.bootstrap_ratio_interval(x, y, reps=4000)
     assert ratio.tolist() == [2.0, 2.0]
-    # column 1: y resamples (2, 2), (2, 4)/(4, 2), (4, 4) with means 2, 3, 4 -> ratios 3, 2, 1.5
-    assert (low.tolist(), high.tolist()) == ([2.0, 1.5], [2.0, 3.0])
+    # column 1, x and y resampled separately: means 4, 6, 8 and 2, 3, 4 (probabilities 1/4, 1/2,
+    # 1/4); the extreme ratios 4 / 4 and 8 / 2 each have probability 1/16 > 2.5%
+    assert (low.tolist(), high.tolist()) == ([2.0, 1.0], [2.0, 4.0])
     with pytest.raises(ValueError, match="alike"):
         stats.bootstrap_ratio_interval(x, y[:, :1])
 
@@ -423,9 +424,9 @@ def test_bootstrap_ratio_interval_by_hand():
 def test_performance_profile_by_hand_and_as_rliable():
     from rliable import library
 
-    taus = np.array([0.0, 0.3, 0.6, 0.9])
+    taus = np.array([0.0, 0.3, 0.5, 0.9])
     scores = {"a": [0.2, 0.8], "b": [0.5, 0.5]}
-    # tau 0.3: a 1/2 above, b 2/2 -> 0.75; tau 0.6: a 1/2, b 0 -> 0.25
+    # tau 0.3: a 1/2 above, b 2/2 -> 0.75; tau 0.5: a 1/2, b 0 (a score equal to tau is not above)
     profile, low, high = stats.performance_profile(scores, taus, reps=200)
     assert profile.tolist() == [1.0, 0.75, 0.25, 0.0]
     assert np.all(low <= profile) and np.all(profile <= high)
@@ -687,3 +688,34 @@ def test_corrupt_record_is_listed_not_fatal(tmp_path: Path):
     assert main([str(tmp_path / "records"), "--out", str(out), "--no-figures", "--reps", "10"]) == 0
     assert "not a run record" in (out / "results.md").read_text()
     assert result(out, "dog-run", "ppo")["n_seeds"] == "1"
+
+
+def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
+    """The diagnostics figure's ratio panel: an SD variant's surrogate variance / its baseline's."""
+    from torchrl_sd.report.cells import build_cells
+    from torchrl_sd.report.plots import _variance_ratio_lines
+    from torchrl_sd.report.runs import load_runs
+
+    for algo in ("ppo", "sd_ppo"):
+        for seed in range(2):
+            path = write_run(tmp_path / f"{algo}{seed}", "dog-run", algo, seed, 1.0)
+            rows = read_csv(path / "metrics.csv")
+            for row in rows:  # the baseline's variance 0.4, the variant's 0.1 and 0.3 (mean 0.2)
+                row["surrogate_variance"] = 0.4 if algo == "ppo" else 0.1 + 0.2 * seed
+            with open(path / "metrics.csv", "w", newline="") as handle:
+                writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(rows)
+    cells = build_cells(load_runs([tmp_path]), reps=200)
+    [(label, grid, (ratio, low, high))] = _variance_ratio_lines(cells, "dog-run", cells.labels)
+    assert label == "sd_ppo" and len(grid) == 12
+    assert np.allclose(ratio, 0.5)
+    # the variant's two seeds resampled: means 0.1, 0.2, 0.3 -> ratios 0.25, 0.5, 0.75
+    assert np.allclose(low, 0.25) and np.allclose(high, 0.75)
+    from torchrl_sd.report.diagnostics import diagnostics_rows
+
+    row = next(r for r in diagnostics_rows(cells) if r["algo"] == "sd_ppo")
+    assert row["surrogate_variance_mean"] == pytest.approx(0.2)
+    assert (row["surrogate_variance_ci_low"], row["surrogate_variance_ci_high"]) == pytest.approx(
+        (0.1, 0.3)
+    )

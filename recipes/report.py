@@ -1,9 +1,13 @@
 """Report of training runs: ``python recipes/report.py DIR... [--out OUT]``.
 
-DIR: run directories or sweep directories (searched at any depth for directories holding
-``config.yaml``). Writes results.md/.csv, aggregates.md/.csv, runs.csv, paper_comparison.md (when
-the environments are the paper's) and figures/*.png into OUT (default: DIR/report of the first DIR).
-See docs/reports.md.
+DIR: run directories, run records (``*.run.json.gz``) or directories holding either (searched at
+any depth). Writes results.md/.csv, aggregates.md/.csv, diagnostics.md/.csv, runs.csv,
+paper_comparison.md (when the environments are the paper's) and figures/*.png (returns,
+diagnostics, aggregates, performance profiles) into OUT (default: DIR/report of the first DIR).
+
+``python recipes/report.py archive DIR... --to RECORDS`` writes a compressed record of every
+finished run under DIR into RECORDS (e.g. docs/results/<sweep>/runs/), from which the report is
+written as from the run directories. See docs/reports.md.
 """
 
 import sys

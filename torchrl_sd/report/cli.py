@@ -76,7 +76,11 @@ def build_archive_parser() -> argparse.ArgumentParser:
         help="run directories or sweep directories, searched at any depth",
     )
     parser.add_argument(
-        "--to", type=Path, required=True, help="directory of the records, e.g. docs/results/S/runs"
+        "--to",
+        type=Path,
+        required=True,
+        metavar="RECORDS",
+        help="directory of the records, e.g. docs/results/SWEEP/runs",
     )
     return parser
 
@@ -85,7 +89,7 @@ def _bad_input(dirs: Sequence[str]) -> str | None:
     for name in dirs:
         path = Path(name)
         if not path.exists():
-            return f"{name}: no such directory"
+            return f"{name}: no such file or directory"
         if not find_run_dirs(path):
             return (
                 f"{name}: no run in it (a directory holding config.yaml, or a *{RECORD_SUFFIX} "

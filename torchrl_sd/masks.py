@@ -60,13 +60,7 @@ def ratio_dropout_mask(log_ratio: torch.Tensor, delta: float, side: Side = "both
         tensor([ True, False,  True])
     """
     check_threshold("delta", delta)
-    check_choice("side", side, SIDES)
-    deviation = log_ratio.detach().exp() - 1
-    if side == "both":
-        return deviation.abs() < delta
-    if side == "left":
-        return -deviation < delta
-    return deviation < delta
+    return ratio_deviation(log_ratio, side) < delta
 
 
 @torch.no_grad()
@@ -131,8 +125,8 @@ def ratio_deviation(log_ratio: torch.Tensor, side: Side = "both") -> torch.Tenso
     """The deviation of ``r = exp(log_ratio)`` from 1 that a ``side`` of dropout penalises.
 
     ``|r - 1|`` for ``"both"``, ``max(1 - r, 0)`` for ``"left"`` (ratios that are too small),
-    ``max(r - 1, 0)`` for ``"right"`` (too large). It is never negative, and
-    :func:`ratio_dropout_mask` keeps exactly the samples whose deviation is below ``delta``.
+    ``max(r - 1, 0)`` for ``"right"`` (too large). It is never negative; the paper's
+    indicator, :func:`ratio_dropout_mask`, keeps the samples whose deviation is below ``delta``.
 
     Examples:
         >>> import torch

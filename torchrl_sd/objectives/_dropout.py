@@ -19,6 +19,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import PPOLoss
 from torchrl.objectives.ppo import _broadcast_advantage_to_log_weight
 
+from torchrl_sd.criteria import DropoutCriterion
 from torchrl_sd.masks import (
     ON_EMPTY,
     SIDES,
@@ -97,8 +98,8 @@ class SampleDropoutLossMixin:
         self.on_empty = on_empty
 
     @property
-    def dropout_threshold(self) -> float | None:
-        """The threshold (``delta`` or ``rho``); ``None`` disables sample dropout."""
+    def dropout_threshold(self) -> float | DropoutCriterion | None:
+        """The threshold (``delta`` or ``rho``) or criterion; ``None`` disables sample dropout."""
         return getattr(self, self.threshold_name)
 
     @property
@@ -129,10 +130,14 @@ class SampleDropoutLossMixin:
                 valid = mask if valid is None else valid & mask
         return valid
 
-    def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor | None:
-        """The dropout indicator of this loss from the log-ratio, or ``None`` (keep every sample).
+    def _computed_dropout_mask(
+        self, log_weight: torch.Tensor, tensordict: TensorDictBase, valid: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        """The dropout indicator of this loss, or ``None`` (keep every sample).
 
-        The one place where a loss defines its dropout criterion; it runs without gradient.
+        The one place where a loss defines its dropout criterion; it runs without gradient,
+        from the log-ratio, the input (for a criterion that reads the advantage) and the valid
+        samples.
         """
         raise NotImplementedError
 
@@ -147,7 +152,7 @@ class SampleDropoutLossMixin:
             return None
         keep = tensordict.get(self.tensor_keys.sample_dropout_mask, default=None)
         if keep is None:
-            keep = self._computed_dropout_mask(log_weight)
+            keep = self._computed_dropout_mask(log_weight, tensordict, valid)
             if keep is None:
                 return None
         else:
@@ -422,24 +427,47 @@ class SampleDropoutLossMixin:
 
 
 class RatioDropoutLossMixin(SampleDropoutLossMixin):
-    """The ratio indicator of SD-PPO and SD-ESPO: ``delta`` and ``side`` before the parent's args."""
+    """The ratio indicator of SD-PPO and SD-ESPO: ``delta`` and ``side`` before the parent's args.
+
+    ``delta`` is the paper's fixed threshold, ``None`` (no dropout) or a
+    :class:`~torchrl_sd.criteria.DropoutCriterion` that chooses the kept samples of each
+    minibatch from the ratio distribution; a criterion is a submodule, saved with the loss.
+    """
 
     def __init__(
         self,
         actor_network: Any = None,
         critic_network: Any = None,
         *,
-        delta: float | None,
+        delta: float | DropoutCriterion | None,
         side: Side,
         critic_dropout: bool,
         on_empty: OnEmpty,
         **kwargs: Any,
     ) -> None:
         check_choice("side", side, SIDES)
-        self.delta = delta
+        criterion = delta if isinstance(delta, DropoutCriterion) else None
+        self.delta = None if criterion is not None else delta
         self.side = side
-        self._init_sample_dropout(delta, critic_dropout, on_empty)
+        self._init_sample_dropout(self.delta, critic_dropout, on_empty)
         super().__init__(actor_network, critic_network, **kwargs)
+        if criterion is not None:
+            self.delta = criterion  # registered as a submodule: its state follows the loss
 
-    def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor:
-        return ratio_dropout_mask(log_weight, self.delta, self.side)
+    def _computed_dropout_mask(
+        self, log_weight: torch.Tensor, tensordict: TensorDictBase, valid: torch.Tensor | None
+    ) -> torch.Tensor:
+        if not isinstance(self.delta, DropoutCriterion):
+            return ratio_dropout_mask(log_weight, self.delta, self.side)
+        advantage = None
+        if self.delta.needs_advantage:
+            # the advantage the surrogate multiplies, standardised over the valid samples (the
+            # kept ones, which the loss standardises over, are what is being chosen)
+            advantage = tensordict.get(self.tensor_keys.advantage).detach()
+            if self.normalize_advantage:
+                advantage = masked_standardize(
+                    advantage,
+                    None if valid is None else self._expand_loss_mask(valid, advantage),
+                    exclude_dims=tuple(self.normalize_advantage_exclude_dims),
+                )
+        return self.delta(log_weight.detach(), advantage, valid, self.side)

@@ -7,6 +7,7 @@ from typing import Any
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from torchrl.objectives import PPOLoss
 
+from torchrl_sd.criteria import DropoutCriterion
 from torchrl_sd.masks import OnEmpty, Side
 from torchrl_sd.objectives._dropout import RatioDropoutLossMixin
 
@@ -33,7 +34,8 @@ class SDESPOLoss(RatioDropoutLossMixin, PPOLoss):
         critic_network: the value network.
 
     Keyword Args:
-        delta: the dropout threshold (default 0.25, the paper's). ``None`` disables dropout.
+        delta: the dropout threshold (default 0.25, the paper's), ``None`` to disable dropout, or a
+            criterion of :mod:`torchrl_sd.criteria` (as for :class:`~torchrl_sd.SDClipPPOLoss`).
         side: ``"both"`` (SD-ESPO), ``"left"`` (LSD-ESPO) or ``"right"`` (RSD-ESPO).
         critic_dropout: mask the critic loss too. Default ``True`` (the paper's equation);
             the authors' release turns it off for SD-ESPO.
@@ -65,7 +67,7 @@ class SDESPOLoss(RatioDropoutLossMixin, PPOLoss):
         actor_network: ProbabilisticTensorDictSequential | None = None,
         critic_network: TensorDictModule | None = None,
         *,
-        delta: float | None = 0.25,
+        delta: float | DropoutCriterion | None = 0.25,
         side: Side = "both",
         critic_dropout: bool = True,
         on_empty: OnEmpty = "keep_all",

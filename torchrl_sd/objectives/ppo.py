@@ -8,6 +8,7 @@ import torch
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from torchrl.objectives import ClipPPOLoss
 
+from torchrl_sd.criteria import DropoutCriterion
 from torchrl_sd.masks import OnEmpty, Side
 from torchrl_sd.objectives._dropout import RatioDropoutLossMixin
 
@@ -39,7 +40,9 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
 
     Keyword Args:
         delta: the dropout threshold (default 1.0, the paper's MuJoCo setting; 0.5 for DMControl
-            and Atari). ``None`` disables dropout.
+            and Atari), ``None`` to disable dropout, or a criterion of :mod:`torchrl_sd.criteria`
+            that sets the kept samples from each minibatch's ratio distribution
+            (``QuantileThreshold``, ``VarianceTargetThreshold``, ``AdaptiveThreshold``).
         side: ``"both"`` (SD, ``|r-1| < delta``), ``"left"`` (LSD, ``1-r < delta``) or
             ``"right"`` (RSD, ``r-1 < delta``).
         critic_dropout: mask the critic loss too (default ``True``, the paper and the release).
@@ -90,7 +93,7 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
         actor_network: ProbabilisticTensorDictSequential | None = None,
         critic_network: TensorDictModule | None = None,
         *,
-        delta: float | None = 1.0,
+        delta: float | DropoutCriterion | None = 1.0,
         side: Side = "both",
         critic_dropout: bool = True,
         on_empty: OnEmpty = "keep_all",

@@ -151,7 +151,9 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             **kwargs,
         )
 
-    def _computed_dropout_mask(self, log_weight: torch.Tensor) -> torch.Tensor:
+    def _computed_dropout_mask(
+        self, log_weight: torch.Tensor, tensordict: TensorDictBase, valid: torch.Tensor | None
+    ) -> torch.Tensor:
         """In :meth:`forward`: KL to the behaviour policy by the ``(r-1) - log r`` estimator."""
         log_ratio = log_weight.detach()
         return kl_dropout_mask(log_ratio.exp() - 1 - log_ratio, self.rho)

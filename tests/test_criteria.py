@@ -177,3 +177,143 @@ def test_adapted_threshold_refuses_bad_steps(name, kwargs):
         adapted_threshold(
             torch.tensor(1.0), torch.tensor(1.0), 1.0, loosen_when_above=True, **kwargs
         )
+
+
+# -- the criteria inside the losses -------------------------------------------------------------
+
+from conftest import make_actor, make_batch, make_critic  # noqa: E402
+
+from torchrl_sd import (  # noqa: E402
+    AdaptiveThreshold,
+    QuantileThreshold,
+    SDClipPPOLoss,
+    SDESPOLoss,
+    VarianceTargetThreshold,
+)
+from torchrl_sd.optim import MinibatchStep  # noqa: E402
+
+EPS = 0.2
+
+
+def clipped_objective_by_hand(actor, batch, keep_of):
+    """-mean_kept(min(r A, clip(r) A)), A standardised over the kept samples; keep from r, A."""
+    log_prob = actor.get_dist(batch).log_prob(batch["action"])
+    ratio = (log_prob - batch["action_log_prob"]).exp()
+    advantage = batch["advantage"].squeeze(-1)
+    keep = torch.tensor(keep_of(ratio.detach().double(), advantage.double()))
+    kept_advantage = advantage[keep]
+    standardised = (advantage - kept_advantage.mean()) / kept_advantage.std()
+    gain = torch.minimum(ratio * standardised, ratio.clamp(1 - EPS, 1 + EPS) * standardised)
+    return -gain[keep].sum() / keep.sum(), keep
+
+
+@pytest.mark.parametrize("side", SIDES)
+def test_sd_ppo_with_the_quantile_criterion_is_the_masked_equation(side):
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor, n=64)
+    loss = SDClipPPOLoss(
+        actor, critic, delta=QuantileThreshold(0.75), side=side, normalize_advantage=True
+    )
+    out = loss(batch)
+    expected, keep = clipped_objective_by_hand(
+        actor,
+        batch,
+        lambda r, a: quantile_mask_by_hand(r.log(), 0.75, side, torch.ones(64, dtype=torch.bool)),
+    )
+    assert 0 < int(keep.sum()) < 64
+    torch.testing.assert_close(out["loss_objective"], expected)
+    torch.testing.assert_close(out["kept_fraction"], keep.float().mean())
+
+
+def test_sd_ppo_with_the_variance_criterion_is_the_masked_equation():
+    """The criterion ranks r A with A standardised over the valid samples (here: all)."""
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor, n=64, log_prob_noise=1.0)
+    loss = SDClipPPOLoss(
+        actor, critic, delta=VarianceTargetThreshold(1.0), normalize_advantage=True
+    )
+    out = loss(batch)
+
+    def keep_of(r, advantage):
+        standardised = (advantage - advantage.mean()) / advantage.std()
+        return variance_mask_by_hand(
+            r.log(), standardised, 1.0, "both", torch.ones(64, dtype=torch.bool)
+        )
+
+    expected, keep = clipped_objective_by_hand(actor, batch, keep_of)
+    assert 0 < int(keep.sum()) < 64
+    torch.testing.assert_close(out["loss_objective"], expected)
+
+
+def test_adaptive_threshold_moves_and_resumes_with_the_loss_state():
+    actor = make_actor("normal")
+    batches = [make_batch(actor, seed=seed, log_prob_noise=0.8) for seed in range(6)]
+
+    def make_loss():
+        criterion = AdaptiveThreshold(0.05, target=0.9)
+        return SDESPOLoss(make_actor("normal"), make_critic(), delta=criterion)
+
+    loss = make_loss()
+    deltas = []
+    for batch in batches[:3]:
+        # each minibatch drops more than 1.5 times the 10% target: delta grows by the factor
+        assert float(loss(batch)["kept_fraction"]) < 1 - 1.5 * 0.1
+        deltas.append(float(loss.delta.delta))
+    assert deltas == pytest.approx([0.05 * 1.5, 0.05 * 1.5**2, 0.05 * 1.5**3])
+    assert "delta.delta" in loss.state_dict()
+
+    resumed = make_loss()
+    resumed.load_state_dict(loss.state_dict())
+    assert float(resumed.delta.delta) == deltas[-1]
+    for batch in batches[3:]:
+        a, b = loss(batch), resumed(batch)
+        assert torch.equal(a["loss_objective"], b["loss_objective"])
+        assert torch.equal(loss.delta.delta, resumed.delta.delta)
+
+
+@pytest.mark.parametrize(
+    "make_criterion",
+    [
+        lambda: QuantileThreshold(0.8),
+        lambda: VarianceTargetThreshold(1.0),
+        lambda: AdaptiveThreshold(0.2, target=0.9),
+        lambda: AdaptiveThreshold(0.2, target=1.0, measure="surrogate_variance"),
+    ],
+    ids=["quantile", "variance", "adaptive_kept", "adaptive_variance"],
+)
+def test_compiled_step_with_a_criterion_equals_the_eager_step(make_criterion, recwarn):
+    def make(compile):
+        loss = SDClipPPOLoss(
+            make_actor("normal"), make_critic(), delta=make_criterion(), functional=False
+        )
+        optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
+        return loss, MinibatchStep(loss, optimizer, max_grad_norm=0.5, compile=compile)
+
+    (eager_loss, eager), (compiled_loss, compiled) = make(False), make(True)
+    for seed in range(3):
+        batch = make_batch(eager_loss.actor_network, seed=seed, log_prob_noise=0.8)
+        a, b = eager(batch.clone()), compiled(batch.clone())
+        assert torch.equal(a["kept_fraction"], b["kept_fraction"])
+        torch.testing.assert_close(a["loss_objective"], b["loss_objective"], rtol=1e-5, atol=1e-6)
+    for p, q in zip(eager_loss.parameters(), compiled_loss.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        dict(eager_loss.named_buffers()), dict(compiled_loss.named_buffers())
+    )
+    assert not [w for w in recwarn if "falls back" in str(w.message)], "the step must trace whole"
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: AdaptiveThreshold(0.0, target=0.9), "initial must be a positive"),
+        (lambda: AdaptiveThreshold(0.5, target=1.0), r"kept fraction in \(0, 1\), got 1.0"),
+        (lambda: AdaptiveThreshold(0.5, target=0.9, measure="kl"), "measure must be one of"),
+        (lambda: AdaptiveThreshold(0.5, target=0.9, factor=0.5), "factor must be greater"),
+        (lambda: VarianceTargetThreshold(-1.0), "target must be a positive"),
+        (lambda: QuantileThreshold(0.0), r"q must be a number in \(0, 1\]"),
+    ],
+)
+def test_criteria_refuse_bad_settings_by_name(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()

@@ -218,11 +218,14 @@ class MinibatchStep:
 
     def _objective(
         self, values: tuple[torch.Tensor, ...], minibatch: TensorDictBase
-    ) -> tuple[torch.Tensor, TensorDictBase]:
-        out = torch.func.functional_call(
-            self._stateless, dict(zip(self._names, values, strict=True)), (minibatch,)
-        )
-        return self.total_loss(out), out
+    ) -> tuple[torch.Tensor, tuple[TensorDictBase, dict[str, torch.Tensor]]]:
+        # A loss may update a buffer in its forward (an adaptive threshold or coefficient); a
+        # grad transform cannot mutate a tensor it captured, so the forward gets copies and the
+        # step writes them back after the transform
+        buffers = {name: buffer.clone() for name, buffer in self._stateless.named_buffers()}
+        tensors = {**dict(zip(self._names, values, strict=True)), **buffers}
+        out = torch.func.functional_call(self._stateless, tensors, (minibatch,))
+        return self.total_loss(out), (out, buffers)
 
     def _fused_step(
         self,
@@ -233,8 +236,11 @@ class MinibatchStep:
         lr: torch.Tensor,
     ) -> Any:
         values = tuple(p.detach() for p in self.parameters)
-        grads, out = torch.func.grad(self._objective, has_aux=True)(values, minibatch)
+        grads, (out, buffers) = torch.func.grad(self._objective, has_aux=True)(values, minibatch)
         grads = list(grads)
+        with torch.no_grad():
+            for name, buffer in self._stateless.named_buffers():
+                buffer.copy_(buffers[name])
         if self.max_grad_norm is not None:
             grads = clip_by_total_norm(grads, self.max_grad_norm)
         with torch.no_grad():

@@ -18,6 +18,11 @@ normalize_advantage: true
 dropout:
   delta: null           # null: no sample dropout
   side: both            # both | left (LSD) | right (RSD)
+  # beyond the paper (docs/theory.md): fixed (the paper's |r-1| < delta) | quantile | variance | adaptive
+  criterion: fixed
+  quantile: 0.9         # criterion=quantile: the kept share of each minibatch
+  variance_target: 1.0  # criterion=variance: the largest variance of r*A kept (A standardised)
+  adaptive_target: 0.95 # criterion=adaptive: the kept fraction delta (its start) is steered toward
   critic_dropout: true
   on_empty: keep_all    # keep_all (the release) | skip
 early_stop_delta: null  # ESPO's delta_es

@@ -18,10 +18,32 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import LossModule
 from torchrl.objectives.value import GAE
 
+from torchrl_sd.criteria import (
+    AdaptiveThreshold,
+    DropoutCriterion,
+    QuantileThreshold,
+    VarianceTargetThreshold,
+)
 from torchrl_sd.objectives.espo import SDESPOLoss
 from torchrl_sd.objectives.ppo import SDClipPPOLoss
 from torchrl_sd.objectives.trpo import SDTRPOLoss
 from torchrl_sd.transforms import SampleDropoutTransform
+
+
+def make_dropout_threshold(dropout: Any) -> float | DropoutCriterion | None:
+    """The ``delta`` of a PPO or ESPO loss from ``algo.dropout``: a number, ``None`` or a criterion.
+
+    ``criterion=fixed`` is the paper's threshold ``dropout.delta`` (``None``: no dropout); the
+    others are the criteria of :mod:`torchrl_sd.criteria`, with ``dropout.delta`` as the
+    adaptive criterion's starting threshold.
+    """
+    if dropout.criterion == "quantile":
+        return QuantileThreshold(dropout.quantile)
+    if dropout.criterion == "variance":
+        return VarianceTargetThreshold(dropout.variance_target)
+    if dropout.criterion == "adaptive":
+        return AdaptiveThreshold(dropout.delta, target=dropout.adaptive_target)
+    return dropout.delta
 
 
 def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) -> LossModule:
@@ -43,7 +65,7 @@ def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) ->
             functional=False,
         )
     common = dict(
-        delta=dropout.delta,
+        delta=make_dropout_threshold(dropout),
         side=dropout.side,
         critic_dropout=dropout.critic_dropout,
         on_empty=dropout.on_empty,

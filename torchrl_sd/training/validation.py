@@ -17,6 +17,7 @@ import torch
 from torchrl_sd.training.envs import FAMILIES
 
 LOSS_FAMILIES: tuple[str, ...] = ("ppo", "espo", "trpo")
+CRITERIA: tuple[str, ...] = ("fixed", "quantile", "variance", "adaptive")
 DEVICES: tuple[str, ...] = ("cpu", "cuda", "auto")
 LOGGERS: tuple[str, ...] = ("csv", "wandb", "tensorboard")
 COLLECTORS: tuple[str, ...] = ("fast", "torchrl")
@@ -122,6 +123,26 @@ def validate_config(cfg: Any) -> None:
         _positive("algo.dropout.delta", dropout.delta, allow_none=True)
         _positive("algo.lr", algo.lr)
         _positive("algo.clip_epsilon", algo.clip_epsilon)
+        if dropout.criterion not in CRITERIA:
+            raise ConfigError(
+                f"algo.dropout.criterion must be one of {CRITERIA}, got {dropout.criterion!r}."
+            )
+        if dropout.criterion == "quantile" and not (
+            isinstance(dropout.quantile, (int, float)) and 0 < dropout.quantile <= 1
+        ):
+            raise ConfigError(f"algo.dropout.quantile must be in (0, 1], got {dropout.quantile!r}.")
+        if dropout.criterion == "variance":
+            _positive("algo.dropout.variance_target", dropout.variance_target)
+        if dropout.criterion == "adaptive":
+            _positive("algo.dropout.delta", dropout.delta)
+            if not (
+                isinstance(dropout.adaptive_target, (int, float))
+                and 0 < dropout.adaptive_target < 1
+            ):
+                raise ConfigError(
+                    f"algo.dropout.adaptive_target must be a kept fraction in (0, 1), "
+                    f"got {dropout.adaptive_target!r}."
+                )
         if dropout.side not in ("both", "left", "right"):
             raise ConfigError(
                 f"algo.dropout.side must be both, left or right, got {dropout.side!r}."
@@ -151,7 +172,7 @@ def validate_config(cfg: Any) -> None:
                 f"dropout_mask='buffer' is for PPO and ESPO; algo {algo.name!r} (TRPO) computes "
                 "its mask on the whole batch in update_actor."
             )
-        if dropout.delta is None:
+        if dropout.delta is None and dropout.criterion == "fixed":
             raise ConfigError(
                 f"dropout_mask='buffer' needs sample dropout; algo {algo.name!r} has "
                 "algo.dropout.delta=null."

@@ -291,6 +291,115 @@ def test_sd_trpo_step_matches_exact_masked_natural_gradient():
     assert not torch.allclose(theta, trial, rtol=1e-3, atol=1e-5)
 
 
+def hand_surrogate_at(hand, theta, mask=None):
+    """``mean_m(r * A_norm)`` at ``theta``, the advantages standardised over ``mask``."""
+    mask = torch.ones_like(hand.advantage, dtype=torch.bool) if mask is None else mask
+    with torch.no_grad():
+        ratio = (hand.dist(theta).log_prob(hand.action) - hand.stored_log_prob).exp()
+    return (ratio * standardize(hand.advantage, mask))[mask].mean()
+
+
+def test_line_search_backtracks_to_the_first_point_inside_the_bound():
+    """SPEC 4: trial k is theta0 + c^k s; the first with mean KL <= tol * max_kl that improves."""
+    net, actor, critic, data = tiny_setup()
+    hand = HandTRPO(net, data)
+    step = hand.step(MAX_KL)
+    coeff, tolerance = 0.8, 0.3
+    old_surrogate = hand_surrogate_at(hand, hand.theta0)
+    for k in range(10):
+        theta = hand.theta0 + coeff**k * step
+        with torch.no_grad():
+            kl = hand.per_sample_kl(theta).mean()
+        if kl <= tolerance * MAX_KL and hand_surrogate_at(hand, theta) > old_surrogate:
+            break
+    assert k >= 2, "the hand line search must backtrack past the first step"
+
+    loss = SDTRPOLoss(
+        actor, critic, rho=None, max_kl=MAX_KL, backtrack_coeff=coeff, kl_tolerance=tolerance
+    )
+    info = loss.update_actor(data)
+
+    assert bool(info["step_accepted"])
+    assert int(info["line_search_steps"]) == k + 1
+    flat = torch.cat([p.detach().reshape(-1) for p in net.parameters()])
+    torch.testing.assert_close(flat, theta, rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(info["kl"], kl, rtol=1e-4, atol=1e-10)
+    torch.testing.assert_close(
+        info["surrogate_improvement"], hand_surrogate_at(hand, theta) - old_surrogate
+    )
+
+
+def test_line_search_restores_the_parameters_after_the_last_failed_trial():
+    net, actor, critic, data = tiny_setup()
+    hand = HandTRPO(net, data)
+    step = hand.step(MAX_KL)
+    coeff, tolerance, trials = 0.9, 0.3, 3
+    for k in range(trials):  # every trial is outside the bound
+        with torch.no_grad():
+            kl = hand.per_sample_kl(hand.theta0 + coeff**k * step).mean()
+        assert kl > tolerance * MAX_KL, k
+    start = param_copy(actor)
+
+    loss = SDTRPOLoss(
+        actor,
+        critic,
+        rho=None,
+        max_kl=MAX_KL,
+        backtrack_coeff=coeff,
+        kl_tolerance=tolerance,
+        line_search_steps=trials,
+    )
+    info = loss.update_actor(data)
+
+    assert not bool(info["step_accepted"])
+    assert int(info["line_search_steps"]) == trials
+    assert params_equal(actor, start)
+    assert float(info["kl"]) == 0.0
+    assert float(info["surrogate_improvement"]) == 0.0
+
+
+def test_update_diagnostics_are_those_of_the_update_after_its_step():
+    """The ratio range, surrogate and ESS of update_actor are over its KL mask, after the step.
+
+    The forward pass masks with the ``(r - 1) - log r`` estimator against the behaviour policy;
+    on this batch that keeps other samples, so diagnostics taken from it would differ.
+    """
+    net, actor, critic, data = tiny_setup()
+    hand = HandTRPO(net, data)
+    with torch.no_grad():
+        trial_kl = hand.per_sample_kl(hand.theta0 + hand.step(MAX_KL))
+    ordered = trial_kl.sort().values
+    rho = float(ordered[15] + ordered[16]) / 2  # half of the 32 samples pass
+    mask = trial_kl < rho
+
+    loss = SDTRPOLoss(actor, critic, rho=rho, max_kl=MAX_KL)
+    info = loss.update_actor(data)
+    assert bool(info["step_accepted"])
+    assert torch.equal(info["sample_dropout_mask"], mask)
+
+    theta = torch.cat([p.detach().reshape(-1) for p in net.parameters()])
+    with torch.no_grad():
+        log_ratio = hand.dist(theta).log_prob(hand.action) - hand.stored_log_prob
+    ratio = log_ratio.exp()
+    gain = (ratio * standardize(hand.advantage, mask))[mask]
+    kept_ratio = ratio[mask]
+    estimator_mask = (ratio - 1) - log_ratio < rho
+    assert not torch.equal(estimator_mask, mask)
+
+    def close(key, expected):
+        torch.testing.assert_close(info[key], expected.to(info[key].dtype), msg=key)
+
+    close("loss_objective", -gain.mean())
+    close("surrogate_variance", gain.var(unbiased=False))
+    close("kept_fraction", mask.double().mean())
+    close("ratio_max", kept_ratio.max())
+    close("ratio_min", kept_ratio.min())
+    close("ESS", kept_ratio.sum() ** 2 / (mask.sum() * (kept_ratio**2).sum()))
+    close("ratio_mean_bias", ratio.mean() - 1)
+    close("ratio_deviation", (ratio - 1).abs().mean())
+    close("kl_approx", -log_ratio.mean())
+
+
 # -- SD-TRPO on the shared fixtures ---------------------------------------------------------
 
 RHO = 0.01  # with max_kl = 0.01 on the shared batch, some but not all samples pass
@@ -467,7 +576,9 @@ def test_forward_on_empty_skip_is_exactly_zero(distribution):
     assert float(out["loss_objective"].detach()) == 0.0
     out["loss_objective"].backward()
     for p in loss.actor_network_params.values(True, True):
-        assert p.grad is None or (p.grad.isfinite().all() and not p.grad.any())
+        # a gradient arrives, and it is exactly zero: the surrogate is selected away, not cut off
+        assert p.grad is not None
+        assert p.grad.isfinite().all() and not p.grad.any()
 
 
 # -- arguments ------------------------------------------------------------------------------

@@ -20,7 +20,12 @@ from torchrl_sd.natural_gradient import (
     trust_region_step,
 )
 from torchrl_sd.objectives._dropout import SampleDropoutLossMixin
-from torchrl_sd.stats import mask_count, masked_mean, masked_standardize, per_sample_kl
+from torchrl_sd.stats import (
+    dropout_diagnostics,
+    masked_mean,
+    masked_standardize,
+    per_sample_kl,
+)
 
 
 class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
@@ -179,14 +184,14 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         valid = self._validity_mask(tensordict, log_weight)
         return _TrustRegionBatch(tensordict, advantage, old_dist, log_weight, valid)
 
-    def _policy_terms(
-        self, batch: _TrustRegionBatch, kept: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Surrogate over ``kept``, mean KL over the valid samples and per-sample KL, at θ."""
-        log_weight, dist, _, log_is_weight = self._log_weight(
-            batch.tensordict, adv_shape=batch.advantage.shape[:-1]
-        )
-        in_use = batch.valid if kept is None else kept
+    def _per_sample_surrogate(
+        self,
+        batch: _TrustRegionBatch,
+        in_use: torch.Tensor | None,
+        log_weight: torch.Tensor,
+        log_is_weight: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """``r_i A_i`` with the advantages standardised over ``in_use``, 0 outside it."""
         advantage = batch.advantage
         if self.normalize_advantage:
             advantage = masked_standardize(
@@ -197,9 +202,46 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             # as in forward: samples out of the surrogate must not carry NaN gradients
             advantage = torch.where(in_use, advantage, 0)
             surrogate_log_weight = torch.where(in_use, log_weight, 0)
-        gain, _ = self._surrogate(surrogate_log_weight, log_is_weight, advantage, in_use)
+        return self._surrogate(surrogate_log_weight, log_is_weight, advantage, in_use)
+
+    def _policy_terms(
+        self, batch: _TrustRegionBatch, kept: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Surrogate over ``kept``, mean KL over the valid samples and per-sample KL, at θ."""
+        log_weight, dist, _, log_is_weight = self._log_weight(
+            batch.tensordict, adv_shape=batch.advantage.shape[:-1]
+        )
+        in_use = batch.valid if kept is None else kept
+        gain, _ = self._per_sample_surrogate(batch, in_use, log_weight, log_is_weight)
         kl = per_sample_kl(batch.old_dist, dist, log_weight.squeeze(-1)).unsqueeze(-1)
         return masked_mean(gain, in_use), masked_mean(kl, batch.valid), kl
+
+    @torch.no_grad()
+    def _update_diagnostics(
+        self, batch: _TrustRegionBatch, kept: torch.Tensor | None
+    ) -> dict[str, torch.Tensor]:
+        """The actor's diagnostics at the current parameters, over the samples the update used.
+
+        Called once the line search has settled the parameters, so the ratios are those after
+        the step (the old ones when it was rejected); see :meth:`update_actor`.
+        """
+        log_weight, _, kl_approx, log_is_weight = self._log_weight(
+            batch.tensordict, adv_shape=batch.advantage.shape[:-1]
+        )
+        in_use = batch.in_use(kept)
+        gain, surrogate_diagnostics = self._per_sample_surrogate(
+            batch, in_use, log_weight, log_is_weight
+        )
+        log_behaviour_weight = log_weight if log_is_weight is None else log_weight + log_is_weight
+        diagnostics = dropout_diagnostics(
+            log_behaviour_weight,
+            batch.valid,
+            in_use,
+            over_valid={"kl_approx": kl_approx},
+            over_kept=surrogate_diagnostics,
+            surrogate=gain,
+        )
+        return {"loss_objective": -masked_mean(gain, in_use), **diagnostics}
 
     def _natural_gradient_step(
         self, batch: _TrustRegionBatch, kept: torch.Tensor | None, params: list[torch.Tensor]
@@ -266,8 +308,15 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         Returns:
             A TensorDict of diagnostics: ``kl`` (mean KL of the final policy),
             ``line_search_steps`` (trial steps evaluated), ``step_accepted``,
-            ``surrogate_improvement``, ``expected_improvement``, ``kept_fraction`` and the
-            ``sample_dropout_mask`` used (shaped like the batch).
+            ``surrogate_improvement``, ``expected_improvement``, the ``sample_dropout_mask``
+            used (shaped like the batch), and the actor's diagnostics of :meth:`forward` taken
+            from this update: over the samples the update optimised (its KL mask, not the
+            ``(r - 1) - log r`` estimator of :meth:`forward`) and with the final parameters,
+            after the accepted step (before it, when the step was rejected):
+            ``loss_objective`` (the negative surrogate), ``surrogate_variance``,
+            ``kept_fraction``, ``ratio_max``, ``ratio_min`` and ``ESS`` over the kept samples,
+            ``ratio_mean_bias``, ``ratio_deviation`` and ``kl_approx`` over the valid ones
+            (see :func:`~torchrl_sd.stats.dropout_diagnostics`).
         """
         batch = self._trust_region_batch(tensordict.clone(False))
         params = self._actor_parameters()
@@ -277,7 +326,6 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         accepted, trials, kl, improvement = self._line_search(
             batch, kept, params, old_params, step, old_surrogate
         )
-        in_use = batch.in_use(kept)
         return TensorDict(
             {
                 "kl": kl,
@@ -285,9 +333,8 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
                 "step_accepted": torch.tensor(accepted),
                 "surrogate_improvement": improvement,
                 "expected_improvement": expected_improvement.detach(),
-                "kept_fraction": mask_count(batch.log_weight, in_use)
-                / mask_count(batch.log_weight, batch.valid).clamp_min(1),
-                "sample_dropout_mask": in_use.squeeze(-1),
+                "sample_dropout_mask": batch.in_use(kept).squeeze(-1),
+                **self._update_diagnostics(batch, kept),
             }
         )
 

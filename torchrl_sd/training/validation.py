@@ -102,7 +102,14 @@ def validate_config(cfg: Any) -> None:
         raise ConfigError(
             f"algo.frames_per_batch={algo.frames_per_batch} is not a multiple of num_envs={cfg.num_envs}."
         )
-    if algo.frames_per_batch % algo.minibatch_size:
+    if algo.minibatch_size > algo.frames_per_batch:
+        raise ConfigError(
+            f"algo.minibatch_size={algo.minibatch_size} is above "
+            f"algo.frames_per_batch={algo.frames_per_batch}."
+        )
+    # PPO and ESPO run epochs of whole minibatches; TRPO's critic draws algo.critic_steps
+    # minibatches without replacement, a new permutation once the batch runs out
+    if algo.family != "trpo" and algo.frames_per_batch % algo.minibatch_size:
         raise ConfigError(
             f"algo.minibatch_size={algo.minibatch_size} does not divide "
             f"algo.frames_per_batch={algo.frames_per_batch}."

@@ -15,6 +15,9 @@ compile: true           # one torch.compile graph per minibatch step: same algor
 collector: fast         # fast (torchrl_sd.training.collectors.SimulatorCollector) | torchrl (TorchRL's Collector): same batches
 progress: true          # tqdm progress bar (frames, frames/s, recent return)
 
+diagnostics:
+  after_step: false     # also log the ratio range and deviation after each step (*_after columns; one more policy forward per step)
+
 eval:
   interval_frames: ${env.eval_interval_frames}   # 0 disables evaluation
   episodes: 5

@@ -103,22 +103,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     env = make_env(
         cfg.env.family, cfg.env.name, seed=cfg.seed, num_envs=cfg.num_envs, gamma=algo.gamma
     )
-    actor, critic = make_agent(env)
+    actor, critic = make_networks(algo, env)
     actor, critic = actor.to(device), critic.to(device)
     loss = make_loss(algo, actor, critic)
     advantage_module = make_advantage(algo, critic)
     is_trpo = algo.family == "trpo"
-    # one step = loss forward, gradient, clipping, Adam; compile=true makes it one graph
-    if is_trpo:  # the actor takes natural-gradient steps (update_actor); Adam trains the critic
-        optimizer = torch.optim.Adam(critic.parameters(), lr=algo.critic_lr, fused=True)
-        minibatch_step = MinibatchStep(
-            loss, optimizer, loss_keys=("loss_critic",), compile=cfg.compile
-        )
-    else:
-        optimizer = torch.optim.Adam(loss.parameters(), lr=algo.lr, eps=algo.adam_eps, fused=True)
-        minibatch_step = MinibatchStep(
-            loss, optimizer, max_grad_norm=algo.max_grad_norm, compile=cfg.compile
-        )
+    optimizer, minibatch_step = make_optimizer(cfg, loss, critic)
     stopper = (
         EarlyStopOnRatioDeviation(algo.early_stop_delta, loss_module=loss)
         if algo.early_stop_delta is not None
@@ -170,34 +160,33 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         buffer.extend(flat.select(*stored_keys, strict=False))
 
         # -- lines 8-12: K epochs of L-sample minibatches; the loss computes the dropout mask
-        outputs: list[TensorDict] = []
         row: dict[str, Any] = {}
         if is_trpo:
+            # the actor's diagnostics are the update's own (its mask, after its step); the
+            # critic's steps contribute their loss only
             info = loss.update_actor(flat)
-            row.update(
-                kl=info["kl"].item(),
-                line_search_steps=info["line_search_steps"].item(),
-                step_accepted=float(info["step_accepted"].item()),
-                kept_fraction=info["kept_fraction"].item(),
-            )
-            for _ in range(algo.critic_steps):
-                outputs.append(minibatch_step(buffer.sample()))
+            outputs = [minibatch_step(buffer.sample()) for _ in range(algo.critic_steps)]
+            averages = {"loss_critic": mean_of(outputs)["loss_critic"]}
+            averages.update(mean_of([info.exclude("sample_dropout_mask")]))
+            if cfg.diagnostics.after_step:
+                row.update({f"{key}_after": averages[key] for key in AFTER_STEP_KEYS})
         else:
-            if stopper is not None:
-                stopper.reset()
-            for _epoch in range(algo.epochs):
-                for _ in range(minibatches_per_epoch):
-                    minibatch = buffer.sample()
-                    outputs.append(minibatch_step(minibatch))
-                    if stopper is not None and stopper.after_step(minibatch):
-                        break
-                if stopper is not None and stopper.stopped:
-                    break
+            outputs, after_step = run_epochs(
+                loss,
+                minibatch_step,
+                buffer.sample,
+                epochs=algo.epochs,
+                minibatches_per_epoch=minibatches_per_epoch,
+                stopper=stopper,
+                after_step=cfg.diagnostics.after_step,
+            )
+            averages = mean_of(outputs)
+            if after_step:
+                row.update({f"{key}_after": value for key, value in mean_of(after_step).items()})
             if stopper is not None:
                 row["early_stop_step"] = stopper.steps
 
         # -- log, check, checkpoint ---------------------------------------------------------
-        averages = mean_of(outputs)
         check_finite(iteration, averages, loss)
         done = batch["next", "done"]
         episode_returns = batch["next", "episode_return"][done]
@@ -247,6 +236,80 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         # the process's high-water mark (in a sweep worker: over the jobs it has run so far)
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
+
+
+#: The ratio statistics that ``diagnostics.after_step=true`` logs after the step, as ``<key>_after``.
+AFTER_STEP_KEYS = ("ratio_max", "ratio_min", "ratio_deviation")
+
+
+def make_networks(algo: DictConfig, env: Any) -> tuple[Any, Any]:
+    """The actor and critic; TRPO's critic has parameters of its own.
+
+    On Atari the agent shares its CNN between policy and value. TRPO's critic then needs a
+    torso of its own: its Adam steps after ``update_actor`` would otherwise move the policy
+    out of the trust region (OpenAI baselines' TRPO fits a separate value network too).
+    """
+    return make_agent(env, share_torso=algo.family != "trpo")
+
+
+def make_optimizer(cfg: DictConfig, loss: Any, critic: Any) -> tuple[Any, MinibatchStep]:
+    """Adam and the minibatch step: forward, gradient, clipping, Adam (one graph when compiled).
+
+    TRPO: the actor takes natural-gradient steps (``update_actor``) and Adam trains the critic's
+    parameters only. PPO and ESPO: Adam on every parameter of the loss.
+    """
+    algo = cfg.algo
+    if algo.family == "trpo":
+        optimizer = torch.optim.Adam(critic.parameters(), lr=algo.critic_lr, fused=True)
+        return optimizer, MinibatchStep(
+            loss, optimizer, loss_keys=("loss_critic",), compile=cfg.compile
+        )
+    optimizer = torch.optim.Adam(loss.parameters(), lr=algo.lr, eps=algo.adam_eps, fused=True)
+    return optimizer, MinibatchStep(
+        loss, optimizer, max_grad_norm=algo.max_grad_norm, compile=cfg.compile
+    )
+
+
+def run_epochs(
+    loss: Any,
+    minibatch_step: Any,
+    sample: Any,
+    *,
+    epochs: int,
+    minibatches_per_epoch: int,
+    stopper: EarlyStopOnRatioDeviation | None = None,
+    after_step: bool = False,
+) -> tuple[list[TensorDict], list[TensorDict]]:
+    """PPO's and ESPO's update, lines 8-12: ``epochs`` epochs of minibatch steps.
+
+    ESPO (``stopper``): after each step the ratio deviation on the minibatch just trained on is
+    measured, and the step at which it first reaches ``delta_es`` ends every epoch.
+    ``after_step``: the minibatch's ratio statistics after the step, over the samples that the
+    step kept (its dropout mask, computed before the step), as SPEC section 5 defines the range.
+
+    Returns:
+        The loss outputs of every step, and their after-step ratio statistics (empty without
+        ``after_step``).
+    """
+    outputs: list[TensorDict] = []
+    after: list[TensorDict] = []
+    if stopper is not None:
+        stopper.reset()
+    for _epoch in range(epochs):
+        for _ in range(minibatches_per_epoch):
+            minibatch = sample()
+            kept = loss.dropout_mask(minibatch) if after_step else None
+            outputs.append(minibatch_step(minibatch))
+            if not after_step and stopper is None:
+                continue
+            if kept is not None:
+                minibatch.set(loss.tensor_keys.sample_dropout_mask, kept)
+            statistics = loss.ratio_statistics(minibatch)
+            if after_step:
+                after.append(statistics.select(*AFTER_STEP_KEYS))
+            if stopper is not None and stopper.update(statistics["ratio_deviation"]):
+                return outputs, after
+    return outputs, after
 
 
 def make_collector(

@@ -24,7 +24,9 @@ def load_recipe() -> ModuleType:
 
     if "torchrl_sd_train_recipe" in sys.modules:
         return sys.modules["torchrl_sd_train_recipe"]
-    spec = importlib.util.spec_from_file_location("torchrl_sd_train_recipe", ROOT / "recipes" / "train.py")
+    spec = importlib.util.spec_from_file_location(
+        "torchrl_sd_train_recipe", ROOT / "recipes" / "train.py"
+    )
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)

@@ -61,13 +61,22 @@ class NatureCNN(nn.Module):
         return features.reshape(*batch, -1)
 
 
-def make_agent(env: EnvBase, *, hidden: int = 64) -> tuple[ProbabilisticActor, TensorDictModule]:
+def make_agent(
+    env: EnvBase, *, hidden: int = 64, share_torso: bool = True
+) -> tuple[ProbabilisticActor, TensorDictModule]:
     """The actor and critic for ``env``.
 
     Continuous actions: separate 2x``hidden`` tanh MLPs, a Gaussian policy with a
     state-independent log-std (initialised at 0), action bounds left to the simulator as in
     the authors' release. One-hot (Atari) actions: a Nature CNN shared by a categorical policy
-    head and the value head.
+    head and the value head, or with ``share_torso=False`` a second Nature CNN for the value
+    (TRPO: the critic's gradient steps must not move the policy after its trust-region step;
+    OpenAI baselines' TRPO fits a separate network for the value too).
+
+    Args:
+        env: the environment whose observation and action specs size the networks.
+        hidden: the width of the MLPs' hidden layers.
+        share_torso: whether the value head sits on the policy's CNN (pixel observations).
     """
     observation_shape = env.observation_spec["observation"].shape[len(env.batch_size) :]
     action_spec = env.action_spec
@@ -85,9 +94,15 @@ def make_agent(env: EnvBase, *, hidden: int = 64) -> tuple[ProbabilisticActor, T
             return_log_prob=True,
         )
         value_head = _orthogonal(nn.Linear(512, 1), 1.0)
-        critic = TensorDictSequential(
-            torso, TensorDictModule(value_head, ["features"], ["state_value"])
-        )
+        if share_torso:
+            critic = TensorDictSequential(
+                torso, TensorDictModule(value_head, ["features"], ["state_value"])
+            )
+        else:
+            critic = ValueOperator(
+                nn.Sequential(NatureCNN(observation_shape[0]), value_head),
+                in_keys=["observation"],
+            )
         return actor, critic
     (n_observations,) = observation_shape
     policy_net = nn.Sequential(

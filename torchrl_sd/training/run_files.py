@@ -53,6 +53,9 @@ METRIC_COLUMNS: tuple[str, ...] = (
     "kl",
     "line_search_steps",
     "step_accepted",
+    "ratio_max_after",
+    "ratio_min_after",
+    "ratio_deviation_after",
 )
 
 #: Fields of ``summary.json``.

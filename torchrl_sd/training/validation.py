@@ -146,6 +146,10 @@ def validate_config(cfg: Any) -> None:
             "compile=true on the CPU needs a C++ compiler (g++, clang++ or $CXX) for "
             "torch.compile; install one or set compile=false."
         )
+    if not isinstance(cfg.diagnostics.after_step, bool):
+        raise ConfigError(
+            f"diagnostics.after_step must be true or false, got {cfg.diagnostics.after_step!r}."
+        )
     if cfg.collector not in COLLECTORS:
         raise ConfigError(f"collector must be one of {COLLECTORS}, got {cfg.collector!r}.")
     if cfg.logger.backend not in LOGGERS:

@@ -109,6 +109,57 @@ def test_state_restores_exactly(family, name):
             done_env.reset_simulators(out[1])
 
 
+def seeded_rollout(env, steps: int = 30) -> list[np.ndarray]:
+    """Raw observations and returns of ``steps`` steps with actions from torch's seed 0.
+
+    Raw: the normalisation statistics are the agent's, and set_seed leaves them alone.
+    """
+    env.reset()
+    torch.manual_seed(0)
+    trace = [env._running.raw_observation.copy()]
+    for _ in range(steps):
+        _, done, _, _ = env.step_simulators(env.actions_to_numpy(env.action_spec.rand()))
+        trace += [env._running.raw_observation.copy(), env.episode_statistics()[0].copy()]
+        env.reset_simulators(done)
+    return trace
+
+
+@pytest.mark.parametrize(("family", "name"), TASKS)
+def test_set_seed_reseeds_the_simulators(family, name):
+    """TorchRL's env.set_seed(s): the same rollout as an env made with seed s, whatever its seed."""
+    made = make_env(family, name, seed=7, num_envs=2)
+    reseeded = [make_env(family, name, seed=seed, num_envs=2) for seed in (0, 123)]
+    for env in reseeded:
+        seeded_rollout(env, 5)  # the seed also holds for an env that has run already
+        env.set_seed(7)
+    expected = seeded_rollout(made)
+    for env in reseeded:
+        for x, y in zip(expected, seeded_rollout(env), strict=True):
+            np.testing.assert_array_equal(x, y)
+    other = make_env(family, name, seed=8, num_envs=2)
+    assert any(
+        not np.array_equal(x, y) for x, y in zip(expected, seeded_rollout(other), strict=True)
+    )
+
+
+def test_an_unknown_wrapper_is_refused_by_name():
+    """Its state would be missing from a checkpoint: resume would not be exact."""
+    import gymnasium as gym
+
+    simulator = make_env("mujoco", "Hopper-v5", seed=0).simulators[0]
+    simulator.get_state()  # the known wrappers are fine
+    simulator.env = gym.wrappers.RecordEpisodeStatistics(simulator.env)
+    with pytest.raises(TypeError, match="RecordEpisodeStatistics"):
+        simulator.get_state()
+
+    class Renamed(gym.wrappers.TimeLimit):
+        """A subclass may add state of its own."""
+
+    simulator.env = Renamed(simulator.env.env, max_episode_steps=1000)
+    with pytest.raises(TypeError, match="Renamed"):
+        simulator.get_state()
+
+
 @pytest.mark.parametrize(
     ("family", "name", "num_envs"),
     [("mujoco", "Hopper-v5", 1), ("mujoco", "Hopper-v5", 3), ("atari", "ALE/Pong-v5", 2)],

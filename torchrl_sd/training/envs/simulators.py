@@ -27,6 +27,8 @@ class Simulator(Protocol):
 
     def reset(self) -> np.ndarray: ...
 
+    def seed(self, seed: int) -> None: ...
+
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]: ...
 
     def get_state(self) -> Any: ...
@@ -34,13 +36,22 @@ class Simulator(Protocol):
     def set_state(self, state: Any) -> None: ...
 
 
-# Per wrapper class, the attributes that carry state between steps.
-_WRAPPER_STATE_ATTRIBUTES: dict[str, tuple[str, ...]] = {
-    "TimeLimit": ("_elapsed_steps",),
-    "OrderEnforcing": ("_has_reset",),
-    "AtariPreprocessing": ("obs_buffer", "lives", "game_over"),
-    "FrameStackObservation": ("obs_queue",),
-}
+def wrapper_state_attributes() -> dict[type, tuple[str, ...]]:
+    """Per Gymnasium wrapper class, the attributes that carry its state between steps.
+
+    Keyed by the classes themselves: a wrapper not listed here (a new one after a Gymnasium
+    upgrade, or a subclass) is refused by :class:`GymnasiumSimulator`, since its state would
+    be missing from a checkpoint and a resumed run would not continue exactly.
+    """
+    from gymnasium import wrappers
+
+    return {
+        wrappers.TimeLimit: ("_elapsed_steps",),
+        wrappers.OrderEnforcing: ("_has_reset",),
+        wrappers.AtariPreprocessing: ("obs_buffer", "lives", "game_over"),
+        # stacked_obs is only the buffer that obs_queue is concatenated into
+        wrappers.FrameStackObservation: ("obs_queue",),
+    }
 
 
 class GymnasiumSimulator:
@@ -56,6 +67,8 @@ class GymnasiumSimulator:
 
     def __init__(self, env_id: str, seed: int, *, atari: bool = False, **kwargs: Any) -> None:
         import gymnasium as gym
+
+        self._state_attributes = wrapper_state_attributes()
 
         if atari:
             import ale_py
@@ -76,6 +89,7 @@ class GymnasiumSimulator:
             # the passive checker costs time every step and its state is not worth restoring
             env = gym.make(env_id, disable_env_checker=True, **kwargs)
         self.env = env
+        self._wrapper_attributes()  # refuse an unknown wrapper now, not at the first checkpoint
         self._seed: int | None = seed
         space = env.observation_space
         self.observation_shape = tuple(space.shape)
@@ -96,6 +110,10 @@ class GymnasiumSimulator:
         self._seed = None
         return np.asarray(observation)
 
+    def seed(self, seed: int) -> None:
+        """Seed the next reset, as ``seed`` at construction does."""
+        self._seed = seed
+
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
         observation, reward, terminated, truncated, _ = self.env.step(action)
         return np.asarray(observation), float(reward), bool(terminated), bool(truncated)
@@ -115,8 +133,8 @@ class GymnasiumSimulator:
             "seed": self._seed,
             "np_random": copy.deepcopy(unwrapped.np_random.bit_generator.state),
             "wrappers": [
-                {name: copy.deepcopy(getattr(w, name)) for name in self._wrapper_attributes(w)}
-                for w in self._wrappers()
+                {name: copy.deepcopy(getattr(wrapper, name)) for name in attributes}
+                for wrapper, attributes in self._wrapper_attributes()
             ],
         }
         if hasattr(unwrapped, "ale"):
@@ -148,9 +166,20 @@ class GymnasiumSimulator:
         else:
             self.env.unwrapped.__dict__.update(pickle.loads(state["unwrapped"]).__dict__)
 
-    @staticmethod
-    def _wrapper_attributes(wrapper: Any) -> tuple[str, ...]:
-        return _WRAPPER_STATE_ATTRIBUTES.get(type(wrapper).__name__, ())
+    def _wrapper_attributes(self) -> list[tuple[Any, tuple[str, ...]]]:
+        """Each wrapper with its state attributes; ``TypeError`` for a wrapper not known."""
+        known = []
+        for wrapper in self._wrappers():
+            cls = type(wrapper)
+            if cls not in self._state_attributes:
+                raise TypeError(
+                    f"{cls.__module__}.{cls.__qualname__} wraps the simulator, and "
+                    "GymnasiumSimulator does not know which of its attributes are state: a "
+                    "checkpoint would miss them and a resumed run would not continue exactly. "
+                    "List them in torchrl_sd.training.envs.simulators.wrapper_state_attributes."
+                )
+            known.append((wrapper, self._state_attributes[cls]))
+        return known
 
 
 class DMControlSimulator:
@@ -185,6 +214,10 @@ class DMControlSimulator:
 
     def reset(self) -> np.ndarray:
         return self._flatten(self.env.reset().observation)
+
+    def seed(self, seed: int) -> None:
+        """Reseed the task's random state (episode initialisation), as at construction."""
+        self.env.task.random.seed(seed)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
         time_step = self.env.step(action)

@@ -241,7 +241,16 @@ class SimulatorVectorEnv(EnvBase):
         return out
 
     def _set_seed(self, seed: int | None) -> None:
-        """Simulators are seeded when they are made; see :func:`torchrl_sd.training.envs.make_env`."""
+        """Reseed simulator ``i`` with ``seed + i``, as :func:`~torchrl_sd.training.envs.make_env` does.
+
+        It takes effect at the next reset, which restarts every simulator (also right after
+        :meth:`set_state`). ``None`` leaves the seeds alone.
+        """
+        if seed is None:
+            return
+        for index, simulator in enumerate(self.simulators):
+            simulator.seed(seed + index)
+        self._running.resume_pending = False
 
     # -- state --------------------------------------------------------------------------------
 

@@ -228,6 +228,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         progress.update(batch.numel())
         progress.set_postfix(fps=f"{frames / row['wall_time']:.0f}", ret=f"{recent_return:.1f}")
     progress.close()
+    logger.close()  # TensorBoard flushes every 2 minutes, a W&B run writes its file at finish
     collector.shutdown()
     return {
         "iterations": iteration,

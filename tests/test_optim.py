@@ -75,16 +75,20 @@ def test_compiled_step_equals_the_textbook_loop(loss_class):
     optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2, eps=1e-5)
     reference_optimizer = torch.optim.Adam(reference.parameters(), lr=1e-2, eps=1e-5)
     step = MinibatchStep(loss, optimizer, max_grad_norm=0.5, compile=True)
+    by_hand = make_sd_loss(loss_class)  # and Adam from its equations, independent of torch's
+    hand = HandAdam(by_hand.parameters(), lr=1e-2, eps=1e-5, max_grad_norm=0.5)
     batches = minibatches(loss, 4)
     for i, minibatch in enumerate(batches):
         if i == 2:  # a learning-rate schedule writes the group's lr; the graph reads it
             for group in (*optimizer.param_groups, *reference_optimizer.param_groups):
                 group["lr"] = 5e-3
+            hand.lr = 5e-3
             torch.compiler.set_stance("fail_on_recompile")
         try:
             out = step(minibatch)
         finally:
             torch.compiler.set_stance("default")
+        hand_step(by_hand, hand, minibatch, LOSS_KEYS)
         expected = textbook_step(reference, reference_optimizer, minibatch, 0.5)
         for key in ("loss_objective", "loss_critic", "kept_fraction"):
             torch.testing.assert_close(out[key], expected[key], rtol=1e-5, atol=1e-6)
@@ -92,6 +96,8 @@ def test_compiled_step_equals_the_textbook_loop(loss_class):
     initial = make_sd_loss(loss_class).parameters()
     for p, q, p0 in zip(loss.parameters(), reference.parameters(), initial, strict=True):
         assert not torch.equal(p, p0), "the steps must move every parameter"
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    for p, q in zip(loss.parameters(), by_hand.parameters(), strict=True):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
     for p, q in zip(loss.parameters(), reference.parameters(), strict=True):
         state, reference_state = optimizer.state[p], reference_optimizer.state[q]
@@ -168,3 +174,102 @@ def test_parameters_outside_the_loss_are_refused():
     stranger = torch.nn.Parameter(torch.zeros(2))
     with pytest.raises(ValueError, match=r"\[0\]"):
         MinibatchStep(loss, torch.optim.Adam([stranger]), compile=True)
+
+
+# -- against Adam written out from its equations ----------------------------------------------
+
+
+class HandAdam:
+    """Adam from Kingma and Ba's equations, after clipping by the total gradient norm.
+
+    ``g <- g min(1, c / (||g|| + 1e-6))``; ``m <- b1 m + (1 - b1) g``; ``v <- b2 v + (1 - b2) g^2``;
+    ``theta <- theta - lr (m / (1 - b1^t)) / (sqrt(v / (1 - b2^t)) + eps)``.
+    """
+
+    def __init__(self, parameters, *, lr, eps=1e-8, betas=(0.9, 0.999), max_grad_norm=None):
+        self.parameters = list(parameters)
+        self.lr, self.eps, (self.b1, self.b2) = lr, eps, betas
+        self.max_grad_norm = max_grad_norm
+        self.m = [torch.zeros_like(p) for p in self.parameters]
+        self.v = [torch.zeros_like(p) for p in self.parameters]
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, grads):
+        if self.max_grad_norm is not None:
+            norm = torch.sqrt(sum((g.double() ** 2).sum() for g in grads)).float()
+            scale = torch.clamp(self.max_grad_norm / (norm + 1e-6), max=1.0)
+            grads = [g * scale for g in grads]
+        self.t += 1
+        for p, g, m, v in zip(self.parameters, grads, self.m, self.v, strict=True):
+            m.mul_(self.b1).add_((1 - self.b1) * g)
+            v.mul_(self.b2).add_((1 - self.b2) * g * g)
+            m_hat = m / (1 - self.b1**self.t)
+            v_hat = v / (1 - self.b2**self.t)
+            p.sub_(self.lr * m_hat / (v_hat.sqrt() + self.eps))
+
+
+def hand_step(loss, hand, minibatch, loss_keys):
+    out = loss(minibatch)
+    total = sum(out[key] for key in loss_keys if key in out.keys())
+    grads = torch.autograd.grad(total, hand.parameters)
+    hand.step(grads)
+
+
+def recipe_optimizer(loss, critic, **algo):
+    """The recipe's own optimizer and minibatch step (``recipes/train.py``'s make_optimizer)."""
+    from omegaconf import OmegaConf
+    from recipe_train import load_recipe
+
+    cfg = OmegaConf.create({"algo": algo, "compile": algo.pop("compile")})
+    return load_recipe().make_optimizer(cfg, loss, critic)
+
+
+def test_the_recipe_s_fused_adam_step_is_adam_s_equations():
+    """PPO and ESPO in the recipe: fused Adam on every parameter, gradients clipped at 0.5."""
+    loss, reference = make_sd_loss(), make_sd_loss()
+    optimizer, step = recipe_optimizer(
+        loss,
+        loss.critic_network,
+        family="ppo",
+        lr=1e-2,
+        adam_eps=1e-5,
+        max_grad_norm=0.5,
+        compile=False,
+    )
+    assert optimizer.defaults["fused"]
+    hand = HandAdam(reference.parameters(), lr=1e-2, eps=1e-5, max_grad_norm=0.5)
+    for minibatch in minibatches(loss, 3):
+        step(minibatch)
+        hand_step(reference, hand, minibatch, LOSS_KEYS)
+    for p, q in zip(loss.parameters(), reference.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("compile", [False, True], ids=["eager", "compiled"])
+def test_the_recipe_s_trpo_critic_step_moves_the_critic_only(compile):
+    """TRPO in the recipe: fused Adam on the critic's parameters, on loss_critic, no clipping."""
+    from torchrl_sd import SDTRPOLoss
+
+    def trpo_loss():
+        return SDTRPOLoss(make_actor(), make_critic(), rho=0.01, functional=False)
+
+    loss, reference = trpo_loss(), trpo_loss()
+    actor_before = [p.detach().clone() for p in loss.actor_network.parameters()]
+    optimizer, step = recipe_optimizer(
+        loss, loss.critic_network, family="trpo", critic_lr=1e-2, compile=compile
+    )
+    assert optimizer.defaults["fused"]
+    # with its own parameters only: on Atari's shared torso, Adam would move the policy too
+    critic_ids = {id(p) for p in loss.critic_network.parameters()}
+    assert {id(p) for p in optimizer.param_groups[0]["params"]} == critic_ids
+    hand = HandAdam(reference.critic_network.parameters(), lr=1e-2)
+    for minibatch in [make_batch(loss.actor_network, seed=seed) for seed in range(3)]:
+        step(minibatch)
+        hand_step(reference, hand, minibatch, ("loss_critic",))
+    for p, q in zip(
+        loss.critic_network.parameters(), reference.critic_network.parameters(), strict=True
+    ):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    for p, p0 in zip(loss.actor_network.parameters(), actor_before, strict=True):
+        assert torch.equal(p, p0)

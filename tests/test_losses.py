@@ -194,29 +194,55 @@ def test_delta_none_equals_torchrl_clip_ppo(distribution, reduction, functional)
     )
 
 
+COMPILED_SETTINGS = dict(
+    delta=0.3, normalize_advantage=True, loss_critic_type="l2", critic_coeff=0.5, functional=False
+)
+
+
+def hand_espo(ratio, keep, advantage):
+    return -(ratio * advantage * keep).sum() / keep.sum()
+
+
 @pytest.mark.parametrize(
-    "make_loss",
+    ("make_loss", "hand_objective"),
     [
-        lambda a, c: SDClipPPOLoss(a, c, delta=0.3, normalize_advantage=True, functional=False),
-        lambda a, c: SDESPOLoss(a, c, delta=0.3, normalize_advantage=True, functional=False),
+        (
+            lambda a, c: SDClipPPOLoss(a, c, **COMPILED_SETTINGS),
+            lambda *terms: hand_clip_ppo(*terms)[0],
+        ),
+        (lambda a, c: SDESPOLoss(a, c, **COMPILED_SETTINGS), hand_espo),
     ],
     ids=["SDClipPPOLoss", "SDESPOLoss"],
 )
-def test_compiled_forward_equals_eager(make_loss):
+def test_compiled_forward_equals_eager(make_loss, hand_objective):
     # the compiled loss forward (MinibatchStep compiles it with the rest of the step); masks and all
     actor, critic = make_actor(), make_critic()
     ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)
     batch = make_batch(actor)
     eager = make_loss(ref_actor, ref_critic)
     assert 0 < eager.dropout_mask(batch).float().mean() < 1, "the batch must drop some samples"
+    compiled = torch.compile(make_loss(actor, critic))
     _same_outputs(
-        torch.compile(make_loss(actor, critic)),
+        compiled,
         eager,
         batch,
         (torch.nn.ModuleList([actor, critic]), torch.nn.ModuleList([ref_actor, ref_critic])),
         keys=("loss_objective", "loss_critic", "kept_fraction", "ratio_max"),
         tolerance=1e-5,
     )
+    # and the compiled forward against the equations, independently of the eager code
+    out = compiled(batch.clone())
+    ratio, keep, advantage, value, _ = hand_terms(actor, critic, batch, 0.3)
+    objective = hand_objective(ratio, keep, advantage)
+    torch.testing.assert_close(out["loss_objective"], objective, rtol=1e-5, atol=1e-6)
+    target = batch["value_target"].squeeze(-1)
+    critic_loss = 0.5 * ((value - target) ** 2 * keep).sum() / keep.sum()  # critic dropout on
+    torch.testing.assert_close(out["loss_critic"], critic_loss, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["kept_fraction"], keep.float().mean())
+    torch.testing.assert_close(out["ratio_max"], ratio.detach()[keep].max())
+    got = grads(out["loss_objective"], actor)
+    for g, w in zip(got, grads(objective, actor), strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)
 
 
 def test_delta_none_equals_torchrl_ppo_for_espo(distribution):
@@ -472,6 +498,16 @@ def test_the_minibatch_keys_are_all_a_minibatch_step_reads(make_loss, with_mask)
     assert set(full_out.keys()) == set(stored_out.keys())
     for key, value in full_out.items():
         assert torch.equal(value, stored_out[key]), key
+    # and against what SPEC section 2 says a step reads: observation, action, stored log-prob,
+    # advantage, value target, and the optional precomputed mask; nothing else
+    assert set(minibatch_keys(loss)) == {
+        "observation",
+        "action",
+        "action_log_prob",
+        "advantage",
+        "value_target",
+        "sample_dropout_mask",
+    }
     if isinstance(loss, SDESPOLoss):  # the early-stop hook's measurement reads the same entries
         assert torch.equal(
             loss.ratio_statistics(batch)["ratio_deviation"],

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from recipe_train import compose_config, presets
 
 from torchrl_sd.training.run_files import METRIC_COLUMNS
 
@@ -32,20 +33,11 @@ def tiny(total_frames: int = 2048) -> tuple[str, ...]:
 #: The longest a single recipe command may take before the test gives up on it.
 TIMEOUT_S = 300
 
-ALGOS = (
-    "ppo",
-    "sd_ppo",
-    "espo",
-    "espo_mb",
-    "sd_espo",
-    "sd_espo_mb",
-    "lsd_espo",
-    "rsd_espo",
-    "trpo",
-    "sd_trpo",
-)
-ESPO_ALGOS = frozenset({"espo", "espo_mb", "sd_espo", "sd_espo_mb", "lsd_espo", "rsd_espo"})
-TRPO_ALGOS = frozenset({"trpo", "sd_trpo"})
+#: Every ``conf/algo`` preset, from the files: a new preset cannot escape the tests.
+ALGOS = tuple(presets("algo"))
+_FAMILY = {algo: compose_config(f"algo={algo}").algo.family for algo in ALGOS}
+ESPO_ALGOS = frozenset(algo for algo in ALGOS if _FAMILY[algo] == "espo")
+TRPO_ALGOS = frozenset(algo for algo in ALGOS if _FAMILY[algo] == "trpo")
 
 #: Columns every algorithm fills with a finite number.
 ALWAYS_FINITE = (
@@ -64,6 +56,8 @@ ALWAYS_FINITE = (
     "optimizer_steps",
 )
 TRPO_COLUMNS = ("kl", "line_search_steps", "step_accepted")
+#: Filled only with diagnostics.after_step=true.
+AFTER_STEP_COLUMNS = ("ratio_max_after", "ratio_min_after", "ratio_deviation_after")
 
 
 def recipe_env() -> dict[str, str]:
@@ -207,6 +201,9 @@ def check_completed_run(
         else:
             for column in TRPO_COLUMNS:
                 assert row[column] == "", f"{column} outside TRPO"
+    for row in rows:
+        for column in AFTER_STEP_COLUMNS:
+            assert row[column] == "", f"{column} without diagnostics.after_step"
     assert number(rows[-1], "frames") == frames
 
     summary = read_summary(run_dir)

@@ -107,39 +107,50 @@ def test_after_step_measures_unmasked_ratio_deviation(distribution):
     assert hook.stop_step == 1
 
 
-def test_plain_espo_loop_breaks_out_of_all_epochs():
+def test_the_recipe_s_espo_loop_breaks_out_of_all_epochs():
+    """``recipes/train.py``'s own loop, with real Adam steps: the stop ends every epoch."""
+    from recipe_train import load_recipe
+
+    from torchrl_sd.optim import MinibatchStep
+
     torch.manual_seed(0)
     actor = make_actor("normal")
     critic = make_critic()
     batch = make_sampled_batch(actor, n=64, log_prob_noise=0.0)  # fresh data: every ratio is 1
     loss = SDESPOLoss(actor, critic, delta=0.25)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=0.03)
+    step = MinibatchStep(loss, torch.optim.Adam(loss.parameters(), lr=0.03))
     hook = EarlyStopOnRatioDeviation(delta_es=0.25, loss_module=loss)
     generator = torch.Generator().manual_seed(0)
     epochs, minibatch_size = 10, 16
-    max_steps = epochs * batch.shape[0] // minibatch_size
+    minibatches_per_epoch = batch.shape[0] // minibatch_size
+    indices = iter(
+        [
+            index
+            for _ in range(epochs)
+            for index in torch.randperm(batch.shape[0], generator=generator).split(minibatch_size)
+        ]
+    )
 
     deviations = []
-    hook.reset()
-    for _ in range(epochs):
-        stop = False
-        for index in torch.randperm(batch.shape[0], generator=generator).split(minibatch_size):
-            minibatch = batch[index]
-            out = loss(minibatch)
-            (out["loss_objective"] + out["loss_critic"]).backward()
-            optimizer.step()
-            optimizer.zero_grad()
-            deviations.append(hand_deviation(actor, minibatch))
-            if hook.after_step(minibatch):
-                stop = True
-                break
-        if stop:
-            break
+
+    def measured_step(minibatch):
+        out = step(minibatch)
+        deviations.append(hand_deviation(actor, minibatch))
+        return out
+
+    outputs, _ = load_recipe().run_epochs(
+        loss,
+        measured_step,
+        lambda: batch[next(indices)],
+        epochs=epochs,
+        minibatches_per_epoch=minibatches_per_epoch,
+        stopper=hook,
+    )
 
     first = next(i for i, x in enumerate(deviations) if x >= 0.25) + 1
-    assert 1 < first < max_steps  # the rule fired, not on the first step, before the end
+    assert 1 < first < epochs * minibatches_per_epoch  # fired, not at once, before the end
     assert hook.stop_step == first
-    assert hook.steps == first == len(deviations)
+    assert hook.steps == first == len(deviations) == len(outputs)
     assert hook.last_deviation == pytest.approx(deviations[-1], rel=1e-5)
 
 

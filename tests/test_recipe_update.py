@@ -11,12 +11,13 @@ import copy
 import pytest
 import torch
 from conftest import make_actor, make_batch, make_critic
-from recipe_train import compose_config, load_recipe
+from recipe_train import compose_config, load_recipe, train_in_process
 from tensordict import TensorDict
 from torch import distributions as d
 
 from torchrl_sd import EarlyStopOnRatioDeviation, SDESPOLoss
 from torchrl_sd.training.builders import make_advantage, make_loss
+from torchrl_sd.training.run_files import read_metrics
 
 recipe = load_recipe()
 
@@ -164,3 +165,30 @@ def test_trpo_critic_steps_leave_the_trust_region_step_alone():
         kl = d.kl_divergence(old_dist, actor.get_dist(flat.clone())).mean()
     torch.testing.assert_close(kl, info["kl"], rtol=1e-4, atol=1e-7)
     assert kl <= 1.5 * cfg.algo.max_kl
+
+
+@pytest.mark.parametrize("algo", ["sd_espo_mb", "sd_trpo"])
+def test_after_step_columns_in_a_run(tmp_path, algo):
+    cfg = compose_config(
+        f"algo={algo}",
+        "env=hopper",
+        "algo.frames_per_batch=128",
+        "algo.minibatch_size=32",
+        "algo.epochs=2",
+        *(["algo.critic_steps=2"] if algo == "sd_trpo" else []),
+        "total_frames=128",
+        "eval.interval_frames=0",
+        "progress=false",
+        "compile=false",
+        "diagnostics.after_step=true",
+    )
+    train_in_process(cfg, tmp_path)
+    (row,) = read_metrics(tmp_path)
+    for key in recipe.AFTER_STEP_KEYS:
+        assert row[f"{key}_after"] is not None, key
+    assert row["ratio_min_after"] <= row["ratio_max_after"]
+    if algo == "sd_trpo":  # the update's own diagnostics are already those after its step
+        for key in recipe.AFTER_STEP_KEYS:
+            assert row[f"{key}_after"] == row[key]
+    else:  # a step moves the ratios away from 1
+        assert row["ratio_deviation_after"] > row["ratio_deviation"]

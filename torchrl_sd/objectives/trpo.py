@@ -52,7 +52,11 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
 
     :meth:`forward` returns, like every TorchRL loss, ``loss_objective`` (the negative
     surrogate), ``loss_critic`` (unmasked: train the critic with ordinary gradient steps on it)
-    and the diagnostics of :class:`~torchrl_sd.SDClipPPOLoss`.
+    and the diagnostics of :class:`~torchrl_sd.SDClipPPOLoss`, masked with the estimator
+    ``(r - 1) - log r < rho`` against the behaviour policy. That is not the mask of the update:
+    log the actor's diagnostics from :meth:`update_actor`, which returns them over its own mask,
+    after its step. Train the critic on parameters of its own: gradient steps on a torso shared
+    with the actor would move the policy after the trust-region step.
 
     Args:
         actor_network: the policy, a probabilistic TensorDict module.

@@ -16,6 +16,9 @@ collector: fast         # fast (torchrl_sd.training.collectors.SimulatorCollecto
 dropout_mask: loss      # loss (the loss computes it on each minibatch) | buffer (the replay buffer's SampleDropoutTransform writes it as the minibatch is sampled; PPO and ESPO with dropout): same metrics
 progress: true          # tqdm progress bar (frames, frames/s, recent return)
 
+diagnostics:
+  after_step: false     # also log the ratio range and deviation after each step (*_after columns; one more policy forward per step)
+
 eval:
   interval_frames: ${env.eval_interval_frames}   # 0 disables evaluation
   episodes: 5

@@ -20,7 +20,7 @@ from torchrl_sd.natural_gradient import (
 )
 from torchrl_sd.objectives._dropout import SampleDropoutLossMixin
 from torchrl_sd.stats import (
-    mask_count,
+    dropout_diagnostics,
     masked_mean,
     masked_standardize,
     masked_surrogate_terms,
@@ -52,7 +52,11 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
 
     :meth:`forward` returns, like every TorchRL loss, ``loss_objective`` (the negative
     surrogate), ``loss_critic`` (unmasked: train the critic with ordinary gradient steps on it)
-    and the diagnostics of :class:`~torchrl_sd.SDClipPPOLoss`.
+    and the diagnostics of :class:`~torchrl_sd.SDClipPPOLoss`, masked with the estimator
+    ``(r - 1) - log r < rho`` against the behaviour policy. That is not the mask of the update:
+    log the actor's diagnostics from :meth:`update_actor`, which returns them over its own mask,
+    after its step. Train the critic on parameters of its own: gradient steps on a torso shared
+    with the actor would move the policy after the trust-region step.
 
     Args:
         actor_network: the policy, a probabilistic TensorDict module.
@@ -173,6 +177,21 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         valid = self._validity_mask(tensordict, log_weight)
         return _TrustRegionBatch(tensordict, advantage, old_dist, log_weight, valid)
 
+    def _per_sample_surrogate(
+        self,
+        batch: _TrustRegionBatch,
+        in_use: torch.Tensor | None,
+        log_weight: torch.Tensor,
+        log_is_weight: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """``r_i A_i`` with the advantages standardised over ``in_use``, 0 outside it."""
+        advantage = batch.advantage
+        if self.normalize_advantage:
+            advantage = masked_standardize(
+                advantage, in_use, exclude_dims=tuple(self.normalize_advantage_exclude_dims)
+            )
+        return masked_surrogate_terms(log_weight, advantage, in_use, log_is_weight=log_is_weight)
+
     def _policy_terms(
         self, batch: _TrustRegionBatch, kept: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -181,14 +200,33 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             batch.tensordict, adv_shape=batch.advantage.shape[:-1]
         )
         in_use = batch.valid if kept is None else kept
-        advantage = batch.advantage
-        if self.normalize_advantage:
-            advantage = masked_standardize(
-                advantage, in_use, exclude_dims=tuple(self.normalize_advantage_exclude_dims)
-            )
-        gain = masked_surrogate_terms(log_weight, advantage, in_use, log_is_weight=log_is_weight)
+        gain = self._per_sample_surrogate(batch, in_use, log_weight, log_is_weight)
         kl = per_sample_kl(batch.old_dist, dist, log_weight.squeeze(-1)).unsqueeze(-1)
         return masked_mean(gain, in_use), masked_mean(kl, batch.valid), kl
+
+    @torch.no_grad()
+    def _update_diagnostics(
+        self, batch: _TrustRegionBatch, kept: torch.Tensor | None
+    ) -> dict[str, torch.Tensor]:
+        """The actor's diagnostics at the current parameters, over the samples the update used.
+
+        Called once the line search has settled the parameters, so the ratios are those after
+        the step (the old ones when it was rejected); see :meth:`update_actor`.
+        """
+        log_weight, _, kl_approx, log_is_weight = self._log_weight(
+            batch.tensordict, adv_shape=batch.advantage.shape[:-1]
+        )
+        in_use = batch.in_use(kept)
+        gain = self._per_sample_surrogate(batch, in_use, log_weight, log_is_weight)
+        log_behaviour_weight = log_weight if log_is_weight is None else log_weight + log_is_weight
+        diagnostics = dropout_diagnostics(
+            log_behaviour_weight,
+            batch.valid,
+            in_use,
+            over_valid={"kl_approx": kl_approx},
+            surrogate=gain,
+        )
+        return {"loss_objective": -masked_mean(gain, in_use), **diagnostics}
 
     def _natural_gradient_step(
         self, batch: _TrustRegionBatch, kept: torch.Tensor | None, params: list[torch.Tensor]
@@ -255,8 +293,15 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         Returns:
             A TensorDict of diagnostics: ``kl`` (mean KL of the final policy),
             ``line_search_steps`` (trial steps evaluated), ``step_accepted``,
-            ``surrogate_improvement``, ``expected_improvement``, ``kept_fraction`` and the
-            ``sample_dropout_mask`` used (shaped like the batch).
+            ``surrogate_improvement``, ``expected_improvement``, the ``sample_dropout_mask``
+            used (shaped like the batch), and the actor's diagnostics of :meth:`forward` taken
+            from this update: over the samples the update optimised (its KL mask, not the
+            ``(r - 1) - log r`` estimator of :meth:`forward`) and with the final parameters,
+            after the accepted step (before it, when the step was rejected):
+            ``loss_objective`` (the negative surrogate), ``surrogate_variance``,
+            ``kept_fraction``, ``ratio_max``, ``ratio_min`` and ``ESS`` over the kept samples,
+            ``ratio_mean_bias``, ``ratio_deviation`` and ``kl_approx`` over the valid ones
+            (see :func:`~torchrl_sd.stats.dropout_diagnostics`).
         """
         batch = self._trust_region_batch(tensordict.clone(False))
         params = self._actor_parameters()
@@ -266,7 +311,6 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         accepted, trials, kl, improvement = self._line_search(
             batch, kept, params, old_params, step, old_surrogate
         )
-        in_use = batch.in_use(kept)
         return TensorDict(
             {
                 "kl": kl,
@@ -274,9 +318,8 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
                 "step_accepted": torch.tensor(accepted),
                 "surrogate_improvement": improvement,
                 "expected_improvement": expected_improvement.detach(),
-                "kept_fraction": mask_count(batch.log_weight, in_use)
-                / mask_count(batch.log_weight, batch.valid).clamp_min(1),
-                "sample_dropout_mask": in_use.squeeze(-1),
+                "sample_dropout_mask": batch.in_use(kept).squeeze(-1),
+                **self._update_diagnostics(batch, kept),
             }
         )
 

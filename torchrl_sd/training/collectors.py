@@ -12,9 +12,9 @@ policy it does not accelerate it runs TorchRL's collector itself.
 
 from __future__ import annotations
 
+import collections
 import functools
 import math
-from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any, Literal, Protocol
 
@@ -517,12 +517,14 @@ class SimulatorCollector(BaseCollector):
             return self._delegate.set_seed(seed, static_seed=static_seed)
         return self.env.set_seed(seed, static_seed=static_seed)
 
-    def state_dict(self) -> OrderedDict:
+    def state_dict(self) -> collections.OrderedDict:
         """``frames`` and ``iter`` collected so far, and the env's state (see above)."""
         if self._delegate is not None:
             inner = self._delegate.state_dict()
-            return OrderedDict(collector_state_dict=inner, frames=self._frames, iter=self._iter)
-        return OrderedDict(
+            return collections.OrderedDict(
+                collector_state_dict=inner, frames=self._frames, iter=self._iter
+            )
+        return collections.OrderedDict(
             env_state_dict=self.env.get_state(), frames=self._frames, iter=self._iter
         )
 

@@ -307,7 +307,10 @@ def test_compiled_step_with_a_criterion_equals_the_eager_step(make_criterion, re
     ("make", "message"),
     [
         (lambda: AdaptiveThreshold(0.0, target=0.9), "initial must be a positive"),
-        (lambda: AdaptiveThreshold(0.5, target=1.0), r"kept fraction in \(0, 1\), got 1.0"),
+        (
+            lambda: AdaptiveThreshold(0.5, target=1.0),
+            r"target must be a number in \(0, 1\), got 1.0",
+        ),
         (lambda: AdaptiveThreshold(0.5, target=0.9, measure="kl"), "measure must be one of"),
         (lambda: AdaptiveThreshold(0.5, target=0.9, factor=0.5), "factor must be greater"),
         (lambda: VarianceTargetThreshold(-1.0), "target must be a positive"),

@@ -16,12 +16,10 @@ from typing import Literal
 
 import torch
 
+from torchrl_sd.checks import check_choice, check_fraction, check_positive
 from torchrl_sd.masks import (
     Side,
     adapted_threshold,
-    check_choice,
-    check_fraction,
-    check_threshold,
     quantile_dropout_mask,
     ratio_deviation,
     variance_target_dropout_mask,
@@ -111,9 +109,7 @@ class VarianceTargetThreshold(DropoutCriterion):
     needs_advantage = True
 
     def __init__(self, target: float) -> None:
-        if target is None:
-            raise ValueError("target must be a positive number, got None.")
-        check_threshold("target", target)
+        check_positive("target", target)
         super().__init__()
         self.target = target
 
@@ -177,18 +173,12 @@ class AdaptiveThreshold(DropoutCriterion):
         factor: float = 1.5,
         tolerance: float = 1.5,
     ) -> None:
-        if initial is None:
-            raise ValueError("initial must be a positive number, got None.")
-        check_threshold("initial", initial)
+        check_positive("initial", initial)
         check_choice("measure", measure, MEASURES)
-        if measure == "kept_fraction" and not (
-            isinstance(target, (int, float)) and not isinstance(target, bool) and 0 < target < 1
-        ):
-            raise ValueError(f"target must be a kept fraction in (0, 1), got {target!r}.")
-        if measure == "surrogate_variance":
-            if target is None:
-                raise ValueError("target must be a positive number, got None.")
-            check_threshold("target", target)
+        if measure == "kept_fraction":
+            check_fraction("target", target, include_one=False)
+        else:
+            check_positive("target", target)
         # the band rule checks factor and tolerance: fail now, not at the first minibatch
         adapted_threshold(
             torch.tensor(1.0), torch.tensor(1.0), 1.0, loosen_when_above=True, factor=factor,

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.trainers import TrainerHookBase
 
-from torchrl_sd.masks import check_threshold
+from torchrl_sd.checks import check_positive
 
 if TYPE_CHECKING:
     from torchrl.trainers import Trainer
@@ -56,9 +56,7 @@ class EarlyStopOnRatioDeviation(TrainerHookBase):
     def __init__(
         self, delta_es: float = 0.25, *, loss_module: SampleDropoutLossMixin | None = None
     ) -> None:
-        check_threshold("delta_es", delta_es)
-        if delta_es is None:
-            raise ValueError("delta_es must be a positive number, got None.")
+        check_positive("delta_es", delta_es)
         self.delta_es = delta_es
         self.loss_module = loss_module
         self.last_deviation: float | None = None

@@ -11,27 +11,13 @@ from typing import Literal
 
 import torch
 
+from torchrl_sd.checks import check_choice, check_fraction, check_positive
+
 Side = Literal["both", "left", "right"]
 OnEmpty = Literal["keep_all", "skip"]
 
 SIDES: tuple[str, ...] = ("both", "left", "right")
 ON_EMPTY: tuple[str, ...] = ("keep_all", "skip")
-
-
-def check_threshold(name: str, value: float | None) -> None:
-    """Raise ``ValueError`` naming ``name`` unless ``value`` is ``None`` or a finite number > 0."""
-    if value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{name} must be a positive number or None, got {value!r}.")
-    if not value > 0 or value == float("inf"):
-        raise ValueError(f"{name} must be a positive finite number or None, got {value!r}.")
-
-
-def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    """Raise ``ValueError`` naming ``name`` unless ``value`` is one of ``choices``."""
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {choices}, got {value!r}.")
 
 
 @torch.no_grad()
@@ -59,7 +45,7 @@ def ratio_dropout_mask(log_ratio: torch.Tensor, delta: float, side: Side = "both
         >>> ratio_dropout_mask(log_ratio, delta=0.25, side="right")
         tensor([ True, False,  True])
     """
-    check_threshold("delta", delta)
+    check_positive("delta", delta)
     return ratio_deviation(log_ratio, side) < delta
 
 
@@ -77,7 +63,7 @@ def kl_dropout_mask(kl: torch.Tensor, rho: float) -> torch.Tensor:
         >>> kl_dropout_mask(torch.tensor([0.0, 0.005, 0.02]), rho=0.01)
         tensor([ True,  True, False])
     """
-    check_threshold("rho", rho)
+    check_positive("rho", rho)
     return kl.detach() < rho
 
 
@@ -113,12 +99,6 @@ def apply_on_empty(
 
 
 # -- criteria that read the ratio distribution (beyond the paper) ------------------------------
-
-
-def check_fraction(name: str, value: float) -> None:
-    """Raise ``ValueError`` naming ``name`` unless ``value`` is a number in ``(0, 1]``."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 1:
-        raise ValueError(f"{name} must be a number in (0, 1], got {value!r}.")
 
 
 def ratio_deviation(log_ratio: torch.Tensor, side: Side = "both") -> torch.Tensor:
@@ -231,9 +211,7 @@ def variance_target_dropout_mask(
         >>> variance_target_dropout_mask(r.log(), advantage, target=1.0)
         tensor([ True, False,  True, False])
     """
-    check_threshold("target", target)
-    if target is None:
-        raise ValueError("target must be a positive number, got None.")
+    check_positive("target", target)
     deviation = ratio_deviation(log_ratio, side)
     surrogate = (log_ratio.detach().exp() * advantage.detach()).expand_as(deviation).flatten()
     _, order, ranked_valid = _ranked(deviation, valid)
@@ -285,7 +263,7 @@ def adapted_threshold(
         >>> adapted_threshold(delta, torch.tensor(1.2), 1.0, loosen_when_above=False)
         tensor(0.5000)
     """
-    check_threshold("target", target)
+    check_positive("target", target)
     if not factor > 1:
         raise ValueError(f"factor must be greater than 1, got {factor!r}.")
     if not tolerance >= 1:

@@ -19,6 +19,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import PPOLoss
 from torchrl.objectives.ppo import _broadcast_advantage_to_log_weight
 
+from torchrl_sd.checks import check_bool, check_choice, check_threshold
 from torchrl_sd.criteria import DropoutCriterion
 from torchrl_sd.masks import (
     ON_EMPTY,
@@ -26,8 +27,6 @@ from torchrl_sd.masks import (
     OnEmpty,
     Side,
     apply_on_empty,
-    check_choice,
-    check_threshold,
     ratio_dropout_mask,
 )
 from torchrl_sd.stats import (
@@ -92,8 +91,7 @@ class SampleDropoutLossMixin:
     ) -> None:
         check_threshold(self.threshold_name, threshold)
         check_choice("on_empty", on_empty, ON_EMPTY)
-        if not isinstance(critic_dropout, bool):
-            raise ValueError(f"critic_dropout must be a bool, got {critic_dropout!r}.")
+        check_bool("critic_dropout", critic_dropout)
         self.critic_dropout = critic_dropout
         self.on_empty = on_empty
 

@@ -10,7 +10,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from torchrl.objectives import PPOLoss
 
-from torchrl_sd.masks import OnEmpty, apply_on_empty, check_threshold, kl_dropout_mask
+from torchrl_sd.checks import check_fraction, check_positive, check_positive_int
+from torchrl_sd.masks import OnEmpty, apply_on_empty, kl_dropout_mask
 from torchrl_sd.natural_gradient import (
     assign_flat_parameters,
     conjugate_gradient,
@@ -125,19 +126,12 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         loss_critic_type: str = "l2",
         **kwargs: Any,
     ) -> None:
-        check_threshold("max_kl", max_kl)
-        if max_kl is None:
-            raise ValueError("max_kl must be a positive number, got None.")
-        check_threshold("cg_damping", cg_damping)
-        check_threshold("kl_tolerance", kl_tolerance)
-        if not 0 < backtrack_coeff < 1:
-            raise ValueError(f"backtrack_coeff must lie in (0, 1), got {backtrack_coeff!r}.")
-        for name, value in (
-            ("cg_iterations", cg_iterations),
-            ("line_search_steps", line_search_steps),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        check_positive("max_kl", max_kl)
+        check_positive("cg_damping", cg_damping)
+        check_positive("kl_tolerance", kl_tolerance)
+        check_fraction("backtrack_coeff", backtrack_coeff, include_one=False)
+        check_positive_int("cg_iterations", cg_iterations)
+        check_positive_int("line_search_steps", line_search_steps)
         self.rho = rho
         self.max_kl = max_kl
         self.cg_iterations = cg_iterations

@@ -14,6 +14,14 @@ from typing import Any
 
 import torch
 
+from torchrl_sd.checks import (
+    check_bool,
+    check_choice,
+    check_fraction,
+    check_positive,
+    check_positive_int,
+)
+from torchrl_sd.masks import ON_EMPTY, SIDES
 from torchrl_sd.training.envs import FAMILIES
 
 LOSS_FAMILIES: tuple[str, ...] = ("ppo", "espo", "trpo")
@@ -26,18 +34,6 @@ DROPOUT_MASKS: tuple[str, ...] = ("loss", "buffer")
 
 class ConfigError(ValueError):
     """A configuration value that cannot work; the message names it."""
-
-
-def _positive(name: str, value: Any, *, allow_none: bool = False) -> None:
-    if value is None and allow_none:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-        raise ConfigError(f"{name} must be a positive number, got {value!r}.")
-
-
-def _positive_int(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ConfigError(f"{name} must be a positive integer, got {value!r}.")
 
 
 def check_env_id(family: str, name: str) -> None:
@@ -88,18 +84,30 @@ def resolve_device(name: str) -> torch.device:
 
 
 def validate_config(cfg: Any) -> None:
-    """Check a training configuration; raise :class:`ConfigError` at the first bad value."""
+    """Check a training configuration; raise :class:`ConfigError` at the first bad value.
+
+    The checks of single values are the library's (:mod:`torchrl_sd.checks`), named with the
+    configuration's dotted keys; their ``ValueError`` becomes a :class:`ConfigError`.
+    """
+    try:
+        _validate(cfg)
+    except ConfigError:
+        raise
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+
+
+def _validate(cfg: Any) -> None:
     algo, env = cfg.algo, cfg.env
-    if algo.family not in LOSS_FAMILIES:
-        raise ConfigError(f"algo.family must be one of {LOSS_FAMILIES}, got {algo.family!r}.")
+    check_choice("algo.family", algo.family, LOSS_FAMILIES)
     for name in ("frames_per_batch", "minibatch_size", "epochs"):
-        _positive_int(f"algo.{name}", algo[name])
+        check_positive_int(f"algo.{name}", algo[name])
     if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}.")
-    _positive_int("total_frames", cfg.total_frames)
-    _positive_int("num_envs", cfg.num_envs)
-    _positive("algo.gamma", algo.gamma)
-    _positive("algo.lmbda", algo.lmbda)
+    check_positive_int("total_frames", cfg.total_frames)
+    check_positive_int("num_envs", cfg.num_envs)
+    check_positive("algo.gamma", algo.gamma)
+    check_positive("algo.lmbda", algo.lmbda)
     if algo.frames_per_batch % cfg.num_envs:
         raise ConfigError(
             f"algo.frames_per_batch={algo.frames_per_batch} is not a multiple of num_envs={cfg.num_envs}."
@@ -122,60 +130,37 @@ def validate_config(cfg: Any) -> None:
         )
     dropout = algo.dropout
     if algo.family == "trpo":
-        _positive("algo.dropout.rho", dropout.rho, allow_none=True)
-        _positive("algo.max_kl", algo.max_kl)
-        _positive("algo.critic_lr", algo.critic_lr)
-        _positive_int("algo.critic_steps", algo.critic_steps)
+        check_positive("algo.dropout.rho", dropout.rho, allow_none=True)
+        check_positive("algo.max_kl", algo.max_kl)
+        check_positive("algo.critic_lr", algo.critic_lr)
+        check_positive_int("algo.critic_steps", algo.critic_steps)
     else:
-        _positive("algo.dropout.delta", dropout.delta, allow_none=True)
-        _positive("algo.lr", algo.lr)
-        _positive("algo.clip_epsilon", algo.clip_epsilon)
-        if dropout.criterion not in CRITERIA:
-            raise ConfigError(
-                f"algo.dropout.criterion must be one of {CRITERIA}, got {dropout.criterion!r}."
-            )
-        if dropout.criterion == "quantile" and not (
-            isinstance(dropout.quantile, (int, float)) and 0 < dropout.quantile <= 1
-        ):
-            raise ConfigError(f"algo.dropout.quantile must be in (0, 1], got {dropout.quantile!r}.")
+        check_positive("algo.dropout.delta", dropout.delta, allow_none=True)
+        check_positive("algo.lr", algo.lr)
+        check_positive("algo.clip_epsilon", algo.clip_epsilon)
+        check_choice("algo.dropout.criterion", dropout.criterion, CRITERIA)
+        if dropout.criterion == "quantile":
+            check_fraction("algo.dropout.quantile", dropout.quantile)
         if dropout.criterion == "variance":
-            _positive("algo.dropout.variance_target", dropout.variance_target)
+            check_positive("algo.dropout.variance_target", dropout.variance_target)
         if dropout.criterion == "adaptive":
-            _positive("algo.dropout.delta", dropout.delta)
-            if not (
-                isinstance(dropout.adaptive_target, (int, float))
-                and 0 < dropout.adaptive_target < 1
-            ):
-                raise ConfigError(
-                    f"algo.dropout.adaptive_target must be a kept fraction in (0, 1), "
-                    f"got {dropout.adaptive_target!r}."
-                )
-        if dropout.side not in ("both", "left", "right"):
-            raise ConfigError(
-                f"algo.dropout.side must be both, left or right, got {dropout.side!r}."
+            check_positive("algo.dropout.delta", dropout.delta)
+            check_fraction(
+                "algo.dropout.adaptive_target", dropout.adaptive_target, include_one=False
             )
-        if algo.lr_decay not in ("linear", "none"):
-            raise ConfigError(f"algo.lr_decay must be linear or none, got {algo.lr_decay!r}.")
-    _positive("algo.early_stop_delta", algo.early_stop_delta, allow_none=True)
-    if dropout.on_empty not in ("keep_all", "skip"):
-        raise ConfigError(
-            f"algo.dropout.on_empty must be keep_all or skip, got {dropout.on_empty!r}."
-        )
-    if not isinstance(cfg.compile, bool):
-        raise ConfigError(f"compile must be true or false, got {cfg.compile!r}.")
+        check_choice("algo.dropout.side", dropout.side, SIDES)
+        check_choice("algo.lr_decay", algo.lr_decay, ("linear", "none"))
+    check_positive("algo.early_stop_delta", algo.early_stop_delta, allow_none=True)
+    check_choice("algo.dropout.on_empty", dropout.on_empty, ON_EMPTY)
+    check_bool("compile", cfg.compile)
     if cfg.compile and resolve_device(cfg.device).type == "cpu" and not _cxx_compiler():
         raise ConfigError(
             "compile=true on the CPU needs a C++ compiler (g++, clang++ or $CXX) for "
             "torch.compile; install one or set compile=false."
         )
-    if not isinstance(cfg.diagnostics.after_step, bool):
-        raise ConfigError(
-            f"diagnostics.after_step must be true or false, got {cfg.diagnostics.after_step!r}."
-        )
-    if cfg.collector not in COLLECTORS:
-        raise ConfigError(f"collector must be one of {COLLECTORS}, got {cfg.collector!r}.")
-    if cfg.dropout_mask not in DROPOUT_MASKS:
-        raise ConfigError(f"dropout_mask must be one of {DROPOUT_MASKS}, got {cfg.dropout_mask!r}.")
+    check_bool("diagnostics.after_step", cfg.diagnostics.after_step)
+    check_choice("collector", cfg.collector, COLLECTORS)
+    check_choice("dropout_mask", cfg.dropout_mask, DROPOUT_MASKS)
     if cfg.dropout_mask == "buffer":
         if algo.family == "trpo":
             # its mask is the trial step's on the whole batch; the buffer only feeds the critic
@@ -188,14 +173,13 @@ def validate_config(cfg: Any) -> None:
                 f"dropout_mask='buffer' needs sample dropout; algo {algo.name!r} has "
                 "algo.dropout.delta=null."
             )
-    if cfg.logger.backend not in LOGGERS:
-        raise ConfigError(f"logger.backend must be one of {LOGGERS}, got {cfg.logger.backend!r}.")
+    check_choice("logger.backend", cfg.logger.backend, LOGGERS)
     if cfg.logger.backend == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
         raise ConfigError(
             "logger=tensorboard needs the tensorboard package: pip install tensorboard."
         )
     if cfg.eval.interval_frames:
-        _positive_int("eval.episodes", cfg.eval.episodes)
-    _positive_int("checkpoint.interval_iterations", cfg.checkpoint.interval_iterations)
+        check_positive_int("eval.episodes", cfg.eval.episodes)
+    check_positive_int("checkpoint.interval_iterations", cfg.checkpoint.interval_iterations)
     resolve_device(cfg.device)
     check_env_id(env.family, env.name)

@@ -15,7 +15,9 @@ ratios spread around 1 and the dropout masks drop some samples, as they do late 
    ``loss_objective + loss_critic (+ loss_entropy)``, with identical settings
    (``normalize_advantage=True, critic_coeff=0.5, entropy_coeff=0.0, loss_critic_type="l2"``):
    ``SDClipPPOLoss(delta=1.0)`` vs ``ClipPPOLoss``, ``SDESPOLoss(delta=0.25)`` vs ``PPOLoss``, and
-   the SD losses with ``delta=None`` (the mixin's forward, no mask) vs the same parents. The two
+   the SD losses with ``delta=None`` (the mixin's forward, no mask) vs the same parents, and
+   ``SDClipPPOLoss`` with each criterion of ``torchrl_sd.criteria`` (quantile 0.9, variance
+   target 1.0, adaptive toward 0.95 kept) vs ``SDClipPPOLoss(delta=1.0)``. The two
    losses of a pair are timed alternately (order swapped each repeat), ``--inner`` steps per
    sample; the table gives the median time per step of each and the ratio of the medians
    (target: at most 1.05), with the median of the paired ratios beside it. With ``--compiled``
@@ -46,7 +48,14 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss, LossModule, PPOLoss
 
-from torchrl_sd import SDClipPPOLoss, SDESPOLoss, SDTRPOLoss
+from torchrl_sd import (
+    AdaptiveThreshold,
+    QuantileThreshold,
+    SDClipPPOLoss,
+    SDESPOLoss,
+    SDTRPOLoss,
+    VarianceTargetThreshold,
+)
 from torchrl_sd.optim import MinibatchStep
 from torchrl_sd.training.agents import make_agent
 from torchrl_sd.training.envs import make_env
@@ -58,6 +67,14 @@ COMMON: dict[str, Any] = dict(
     normalize_advantage=True, critic_coeff=0.5, entropy_coeff=0.0, loss_critic_type="l2"
 )
 Step = Callable[[], None]
+
+
+#: The criteria beyond the paper, each timed against the fixed threshold (target: at most 1.05).
+CRITERIA: tuple[tuple[str, Callable[[], Any]], ...] = (
+    ("delta=QuantileThreshold(0.9)", lambda: QuantileThreshold(0.9)),
+    ("delta=VarianceTargetThreshold(1.0)", lambda: VarianceTargetThreshold(1.0)),
+    ("delta=AdaptiveThreshold(1.0, target=0.95)", lambda: AdaptiveThreshold(1.0, target=0.95)),
+)
 
 
 def make_networks(env: Any, seed: int = 0) -> tuple[Any, Any]:
@@ -223,6 +240,16 @@ def main(argv: list[str] | None = None) -> None:
             lambda a, c, **kw: SDESPOLoss(a, c, delta=None, **COMMON, **kw),
             lambda a, c, **kw: PPOLoss(a, c, **COMMON, **kw),
         ),
+        *(
+            (
+                f"SDClipPPOLoss({label}) / SDClipPPOLoss(delta=1.0)",
+                lambda a, c, make=make, **kw: SDClipPPOLoss(
+                    a, c, delta=make(), clip_epsilon=0.2, **COMMON, **kw
+                ),
+                lambda a, c, **kw: SDClipPPOLoss(a, c, delta=1.0, clip_epsilon=0.2, **COMMON, **kw),
+            )
+            for label, make in CRITERIA
+        ),
     ]
     print(
         f"\n1. forward + backward per minibatch ({args.repeats} samples of {args.inner} steps, "
@@ -263,12 +290,12 @@ def main(argv: list[str] | None = None) -> None:
     print_table(
         rows,
         [
-            "pair (SD / TorchRL)",
+            "pair (loss / baseline)",
             "timed",
             "minibatch",
             "kept",
-            "SD ms",
-            "TorchRL ms",
+            "loss ms",
+            "baseline ms",
             "ratio",
             "paired ratio",
             "<= 1.05",

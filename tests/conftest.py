@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -15,6 +17,10 @@ from torchrl.modules import (
     TanhNormal,
     ValueOperator,
 )
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # one torch thread per test worker: workers side by side on the cores, not oversubscribed
+    torch.set_num_threads(1)
 
 N_OBS = 3
 N_ACT = 2

@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
-from torchrl.objectives import PPOLoss
+from torchrl.objectives import ClipPPOLoss, PPOLoss
 from torchrl.objectives.ppo import _broadcast_advantage_to_log_weight
 
 from torchrl_sd.criteria import DropoutCriterion
@@ -167,7 +167,9 @@ class SampleDropoutLossMixin:
         ``on_empty`` applied, and shaped like the log-probability (the tensordict's batch shape).
         Without dropout (threshold ``None``) every valid sample is kept.
         """
-        log_weight, _, _, _ = self._log_weight(tensordict, adv_shape=tensordict.batch_size)
+        # on a copy: the actor writes its current distribution parameters, and the input's
+        # are the behaviour policy's (KLPENPPOLoss's KL reads them)
+        log_weight, _, _, _ = self._log_weight(tensordict.copy(), adv_shape=tensordict.batch_size)
         valid = self._validity_mask(tensordict, log_weight)
         kept = self._kept_mask(tensordict, log_weight, valid)
         if kept is None:
@@ -243,18 +245,20 @@ class SampleDropoutLossMixin:
         return log_weight, dist, kl_approx, log_is_weight
 
     def loss_critic(self, tensordict: TensorDictBase) -> tuple[torch.Tensor | None, ...]:
-        """TorchRL's critic loss; with dropout on, the targets outside the critic loss set to 0.
+        """TorchRL's critic loss; with dropout on, non-finite targets outside it set to 0.
 
         The samples outside (dropped with ``critic_dropout``, or invalid) are selected out of
         the mean afterwards; a non-finite target there would still be NaN in the backward pass.
+        Finite targets are left as they are: what reads every target (the running statistics
+        of a value normaliser, ``explained_variance``) sees the data, not the mask.
         """
         kept = tensordict.get(_KEPT, default=None)
         target = tensordict.get(self.tensor_keys.value_target, default=None)
         if kept is not None and target is not None:
             in_use = kept if self.critic_dropout else self._validity_mask(tensordict, kept)
             if in_use is not None:
-                in_use = self._expand_loss_mask(in_use, target)
-                tensordict.set(self.tensor_keys.value_target, torch.where(in_use, target, 0))
+                safe = self._expand_loss_mask(in_use, target) | target.isfinite()
+                tensordict.set(self.tensor_keys.value_target, torch.where(safe, target, 0))
         return super().loss_critic(tensordict)
 
     def _reduce_loss(
@@ -302,8 +306,12 @@ class SampleDropoutLossMixin:
     # -- diagnostics ------------------------------------------------------------------------
 
     def _clip_bounds_or_none(self) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """The log-ratio bounds of the clipped surrogate, ``None`` for the plain ``r * A``."""
-        return None
+        """The log-ratio bounds of the clipped surrogate, ``None`` for the plain ``r * A``.
+
+        A :class:`~torchrl.objectives.ClipPPOLoss` (``MAPPOLoss`` and ``IPPOLoss`` included)
+        clips at ``(log(1 - eps_low), log(1 + eps_high))``.
+        """
+        return self._clip_bounds if isinstance(self, ClipPPOLoss) else None
 
     @torch.no_grad()
     def _diagnostics(
@@ -361,7 +369,7 @@ class SampleDropoutLossMixin:
             (see :func:`~torchrl_sd.stats.dropout_diagnostics`).
         """
         log_weight, _, _, log_is_weight = self._log_weight(
-            tensordict, adv_shape=tensordict.batch_size
+            tensordict.copy(), adv_shape=tensordict.batch_size
         )
         if log_is_weight is not None:
             log_weight = log_weight + log_is_weight
@@ -372,6 +380,16 @@ class SampleDropoutLossMixin:
             kept = self._expand_loss_mask(keep.bool(), log_weight)
             kept = kept if valid is None else kept & valid
         return TensorDict(dropout_diagnostics(log_weight, valid, kept))
+
+    def _parent_forward(
+        self, tensordict: TensorDictBase, kept: torch.Tensor | None
+    ) -> TensorDictBase:
+        """The TorchRL parent's forward on the private copy that carries ``kept``.
+
+        The one place for what the parent's forward does besides its loss terms, and that the
+        hooks cannot reach (``SDKLPENPPOLoss``: the update of the KL coefficient ``beta``).
+        """
+        return super().forward(tensordict)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -387,15 +405,16 @@ class SampleDropoutLossMixin:
             # TorchRL's forward updates the return statistics when it estimates the advantage
             self._scale_advantage(advantage, tensordict, update=True)
         with torch.no_grad():
+            # on a copy, so that the parent's forward finds the input's distribution parameters
             log_weight, _, kl_approx, log_is_weight = self._log_weight(
-                tensordict, adv_shape=advantage.shape[:-1]
+                tensordict.copy(), adv_shape=advantage.shape[:-1]
             )
         valid = self._validity_mask(tensordict, log_weight)
         kept = self._kept_mask(tensordict, log_weight, valid)
         if kept is not None:
             tensordict.set(_KEPT, kept)
 
-        td_out = super().forward(tensordict)
+        td_out = self._parent_forward(tensordict, kept)
         if kept is not None:
             td_out.set(
                 "loss_objective", self._reduce_over(td_out["loss_objective"], tensordict, kept)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import torch
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from torchrl.objectives import ClipPPOLoss
 
@@ -108,7 +107,3 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
             on_empty=on_empty,
             **kwargs,
         )
-
-    def _clip_bounds_or_none(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """ClipPPOLoss's log-ratio bounds ``(log(1 - eps_low), log(1 + eps_high))``."""
-        return self._clip_bounds

@@ -143,7 +143,9 @@ def test_a_collector_mask_of_the_batch_drops_every_agent_of_its_samples():
     keep = ((log_prob - batch["agents", "action_log_prob"]).exp() - 1).abs() < 0.3
     torch.testing.assert_close(loss.dropout_mask(batch), keep & valid.unsqueeze(-1))
     out = loss(batch)
-    torch.testing.assert_close(out["kept_fraction"], (keep & valid.unsqueeze(-1)).sum() / (3 * valid.sum()))
+    torch.testing.assert_close(
+        out["kept_fraction"], (keep & valid.unsqueeze(-1)).sum() / (3 * valid.sum())
+    )
 
 
 def test_value_norm_sees_every_target_under_dropout():

@@ -18,6 +18,7 @@ _EXPORTS: dict[str, str] = {
     "SDKLPENPPOLoss": "torchrl_sd.objectives.klpen",
     "SDMAPPOLoss": "torchrl_sd.objectives.multiagent",
     "SDIPPOLoss": "torchrl_sd.objectives.multiagent",
+    "SDGRPOLoss": "torchrl_sd.objectives.grpo",
     "EarlyStopOnRatioDeviation": "torchrl_sd.hooks",
     "MinibatchStep": "torchrl_sd.optim",
     "SampleDropoutTransform": "torchrl_sd.transforms",

@@ -1,0 +1,143 @@
+"""The ratio criterion of sample dropout for TorchRL's LLM loss GRPO, per token."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import distributions as d
+from torchrl.objectives.llm import GRPOLoss
+
+from torchrl_sd.criteria import DropoutCriterion
+from torchrl_sd.masks import (
+    ON_EMPTY,
+    SIDES,
+    OnEmpty,
+    Side,
+    apply_on_empty,
+    check_choice,
+    check_threshold,
+    ratio_dropout_mask,
+)
+
+
+class SDGRPOLoss(GRPOLoss):
+    r"""GRPO with the ratio criterion of sample dropout on its tokens: a drop-in for :class:`~torchrl.objectives.llm.GRPOLoss`.
+
+    With the token ratio ``r_t = pi(y_t|y_{<t}) / pi_old(y_t|y_{<t})`` and the indicator
+    ``m_t = 1[|r_t - 1| < delta]`` (computed without gradient, before the step), ANDed with
+    GRPO's own token mask (the attention or assistant mask, and the tokens whose stored
+    log-probability is finite):
+
+    .. math::
+
+        L_\pi = -\frac{\sum_t m_t \min(r_t A_t, \operatorname{clip}(r_t, 1-\epsilon_{low},
+                1+\epsilon_{high}) A_t)}{\max(\sum_t m_t, 1)}
+
+    with the default ``aggregation="token_mean"``. The mask is the one GRPO's forward reads
+    from ``_log_weight``: every term that GRPO masks (the objective, the entropy bonus, the KL
+    penalties, ``ESS``) is over the kept tokens, and GRPO's own ``kl_mask_threshold``, when set,
+    drops tokens on top of it. The log-ratio of a dropped token is selected to 0, so an
+    overflowing ratio cannot make the backward pass NaN. ``delta=None`` gives exactly
+    :class:`~torchrl.objectives.llm.GRPOLoss`.
+
+    Args:
+        actor_network: the language-model policy, as for
+            :class:`~torchrl.objectives.llm.GRPOLoss`.
+
+    Keyword Args:
+        delta: the dropout threshold (default 1.0, as :class:`~torchrl_sd.SDClipPPOLoss`, whose
+            clipped surrogate GRPO shares), ``None`` to disable dropout, or a criterion of
+            :mod:`torchrl_sd.criteria`, which then reads the minibatch's token ratios.
+        side: ``"both"`` (``|r-1| < delta``), ``"left"`` (``1-r < delta``) or ``"right"``
+            (``r-1 < delta``).
+        on_empty: when no token is kept, ``"keep_all"`` (default) keeps every token of GRPO's
+            mask; ``"skip"`` makes the masked terms zero (``ESS`` is then NaN, as GRPO's own
+            when its mask is empty).
+        **kwargs: forwarded to :class:`~torchrl.objectives.llm.GRPOLoss` (``clip_epsilon``,
+            ``kl_mask_threshold``, ``aggregation``, ``masking_strategy``, ...).
+
+    GRPO's output is a fixed :class:`~torchrl.objectives.llm.GRPOLossOutput`; the kept tokens
+    are read with :meth:`dropout_mask`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.modules.distributions import LLMMaskedCategorical
+        >>> from torchrl_sd import SDGRPOLoss
+        >>> class TokenPolicy(torch.nn.Module):  # one logit vector per token, for the example
+        ...     def __init__(self, batch, tokens, vocabulary):
+        ...         super().__init__()
+        ...         self.logits = torch.nn.Parameter(torch.zeros(batch, tokens, vocabulary))
+        ...     def get_dist(self, tensordict, logits_key="logits"):
+        ...         return LLMMaskedCategorical(self.logits, tensordict["mask"])
+        >>> data = TensorDict({
+        ...     "mask": torch.ones(2, 4, dtype=torch.bool),
+        ...     ("tokens", "full"): torch.zeros(2, 4, dtype=torch.long),
+        ...     ("log_probs", "full"): torch.tensor([[-1.4, -1.4, -0.6, -1.4]]).expand(2, 4),
+        ...     "advantage": torch.ones(2, 4, 1),
+        ... }, batch_size=[2])
+        >>> loss = SDGRPOLoss(TokenPolicy(2, 4, 4), delta=0.5, entropy_bonus=False)
+        >>> loss.dropout_mask(data)  # pi = 1/4: r = 1.01, 1.01, 0.46, 1.01
+        tensor([[ True,  True, False,  True],
+                [ True,  True, False,  True]])
+        >>> loss(data).loss_objective.backward()
+    """
+
+    def __init__(
+        self,
+        actor_network: Any = None,
+        *,
+        delta: float | DropoutCriterion | None = 1.0,
+        side: Side = "both",
+        on_empty: OnEmpty = "keep_all",
+        **kwargs: Any,
+    ) -> None:
+        check_choice("side", side, SIDES)
+        check_choice("on_empty", on_empty, ON_EMPTY)
+        criterion = delta if isinstance(delta, DropoutCriterion) else None
+        if criterion is None:
+            check_threshold("delta", delta)
+        super().__init__(actor_network, **kwargs)
+        self.delta = delta  # a criterion is registered as a submodule: its state follows the loss
+        self.side = side
+        self.on_empty = on_empty
+
+    def _log_weight(
+        self, tensordict: TensorDictBase, adv_shape: torch.Size
+    ) -> tuple[torch.Tensor, d.Distribution, torch.Tensor, torch.Tensor]:
+        """GRPO's log-ratio and token mask; the mask ANDed with the dropout indicator.
+
+        The log-ratio of a dropped token is selected to 0 before GRPO exponentiates it.
+        """
+        log_weight, dist, kl_approx, mask = super()._log_weight(tensordict, adv_shape)
+        if self.delta is None:
+            return log_weight, dist, kl_approx, mask
+        kept = self._kept_tokens(log_weight.detach(), tensordict, mask)
+        log_weight = torch.where(kept.unsqueeze(-1), log_weight, 0)
+        return log_weight, dist, kl_approx, kept
+
+    def _kept_tokens(
+        self, log_weight: torch.Tensor, tensordict: TensorDictBase, valid: torch.Tensor
+    ) -> torch.Tensor:
+        """The tokens of GRPO's mask ``valid`` that pass the dropout criterion, ``on_empty`` applied."""
+        if isinstance(self.delta, DropoutCriterion):
+            advantage = None
+            if self.delta.needs_advantage:
+                advantage = tensordict.get(self.tensor_keys.advantage, as_padded_tensor=True)
+                advantage = advantage.detach()
+            keep = self.delta(log_weight, advantage, valid.unsqueeze(-1), self.side)
+        else:
+            keep = ratio_dropout_mask(log_weight, self.delta, self.side)
+        return apply_on_empty(keep.squeeze(-1), valid, self.on_empty)
+
+    @torch.no_grad()
+    def dropout_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The boolean mask of the tokens this loss keeps on ``tensordict``, shaped ``[*B, T]``.
+
+        Computed with the current parameters, within GRPO's token mask, with ``on_empty``
+        applied; without dropout (``delta=None``) it is GRPO's token mask.
+        """
+        *_, kept = self._log_weight(tensordict.copy(), adv_shape=tensordict.batch_size)
+        return kept

@@ -34,6 +34,11 @@ autodoc_typehints_description_target = "documented_params"
 _LIBRARY_BASES = [
     "ClipPPOLoss",
     "PPOLoss",
+    "KLPENPPOLoss",
+    "MAPPOLoss",
+    "IPPOLoss",
+    "_MultiAgentPPOMixin",
+    "GRPOLoss",
     "LossModule",
     "TensorDictModuleBase",
     "Module",

@@ -151,3 +151,14 @@ def test_klpen_takes_a_criterion_and_declares_its_outputs():
 def test_bad_klpen_arguments_name_themselves(kwargs, name):
     with pytest.raises(ValueError, match=name):
         SDKLPENPPOLoss(make_actor(), make_critic(), **kwargs)
+
+
+def test_dropout_mask_and_ratio_statistics_leave_the_behaviour_parameters_in_the_input():
+    # KLPENPPOLoss builds the old policy from them: a mask computed on the minibatch first (by
+    # SampleDropoutTransform, say) must not overwrite them with the current policy's
+    actor, critic, batch = moved_batch()
+    loc, scale = batch["loc"].clone(), batch["scale"].clone()
+    loss = SDKLPENPPOLoss(actor, critic, delta=0.3)
+    loss.dropout_mask(batch)
+    loss.ratio_statistics(batch)
+    assert torch.equal(batch["loc"], loc) and torch.equal(batch["scale"], scale)

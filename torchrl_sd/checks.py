@@ -1,8 +1,8 @@
 """Argument checks, the one home of every "bad value" error of the package.
 
 Each raises ``ValueError`` naming the argument and the offending value in one line. The losses,
-the hook and the criteria call them on their arguments; the recipes' configuration check
-(``torchrl_sd.training.validation``) calls the same ones with the configuration's dotted names.
+the hook and the criteria call them on their arguments; the recipes' configuration check calls
+the same ones with the configuration's dotted names.
 """
 
 from __future__ import annotations

@@ -53,6 +53,8 @@ from torchrl_sd.training.run_files import (
     SUMMARY_FILE,
     MetricsWriter,
     atomic_torch_save,
+    git_commit,
+    machine_description,
     read_summary,
     write_summary,
 )
@@ -402,6 +404,8 @@ def main(cfg: DictConfig) -> None:
             stale.unlink(missing_ok=True)
     OmegaConf.save(cfg, run_dir / CONFIG_FILE, resolve=True)
     identity = {"algo": cfg.algo.name, "env": cfg.env.name, "seed": cfg.seed}
+    # provenance for the results: the code's commit and the machine of the run's last segment
+    identity |= {"code": git_commit(Path(__file__).parent), "machine": machine_description()}
     try:
         result = train(cfg, run_dir)
     except Exception as error:

@@ -659,7 +659,7 @@ def test_report_from_records_equals_report_from_runs(tmp_path: Path):
         {k: v for k, v in r.items() if k not in drop} for r in rows_runs
     ]
     assert all(r["machine"] == "" for r in rows_runs)
-    from torchrl_sd.report.records import cpu_model
+    from torchrl_sd.training.run_files import cpu_model
 
     assert all(r["machine"] == cpu_model() != "" for r in rows_records)
     first = next(r for r in rows_records if r["path"].endswith("algo=ppo,seed=0"))

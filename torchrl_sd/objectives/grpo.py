@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 from torch import distributions as d
 from torchrl.objectives.llm import GRPOLoss
 
+from torchrl_sd.checks import check_choice, check_threshold
 from torchrl_sd.criteria import DropoutCriterion
 from torchrl_sd.masks import (
     ON_EMPTY,
@@ -16,8 +17,6 @@ from torchrl_sd.masks import (
     OnEmpty,
     Side,
     apply_on_empty,
-    check_choice,
-    check_threshold,
     ratio_dropout_mask,
 )
 

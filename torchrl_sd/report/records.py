@@ -13,14 +13,19 @@ import datetime
 import gzip
 import json
 import os
-import platform
 import re
-import subprocess
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from torchrl_sd.training.run_files import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
+from torchrl_sd.training.run_files import (
+    CONFIG_FILE,
+    METRICS_FILE,
+    SUMMARY_FILE,
+    git_commit,
+    machine_description,
+    read_summary,
+)
 
 RECORD_SUFFIX = ".run.json.gz"
 RECORD_FORMAT = "torchrl_sd run record"
@@ -41,57 +46,21 @@ def is_record(path: str | Path) -> bool:
     return str(path).endswith(RECORD_SUFFIX)
 
 
-def cpu_model() -> str:
-    """The CPU model: ``model name`` of ``/proc/cpuinfo``, else ``platform.processor()``."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
-
-
-def machine_description() -> dict[str, Any]:
-    """The machine writing a record: CPU model, logical cores, platform (no host name)."""
-    return {
-        "cpu": cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-    }
-
-
-def git_commit(path: Path) -> dict[str, Any] | None:
-    """The commit of the git checkout holding ``path`` and whether it has changes; ``None`` if none."""
-    where = path if path.is_dir() else path.parent
-
-    def git(*args: str) -> str:
-        return subprocess.run(
-            ["git", "-C", str(where), *args], capture_output=True, text=True, check=True, timeout=30
-        ).stdout.strip()
-
-    try:
-        commit = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return {"commit": commit, "dirty": dirty}
-
-
 def make_record(run_dir: Path) -> dict[str, Any]:
     """The record of a run directory (its files as text; a file it lacks is ``None``)."""
     files: dict[str, str | None] = {}
     for name in RECORD_FILES:
         path = run_dir / name
         files[name] = path.read_bytes().decode("utf-8", errors="replace") if path.exists() else None
+    summary = read_summary(run_dir) or {}
     return {
         "format": RECORD_FORMAT,
         "version": RECORD_VERSION,
         "source": str(run_dir),
         "files": files,
-        "machine": machine_description(),
-        "git": git_commit(run_dir),
+        # where the run itself recorded them (its summary), else the archiving machine's
+        "machine": summary.get("machine") or machine_description(),
+        "git": summary.get("code") or git_commit(run_dir),
         "archived_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 

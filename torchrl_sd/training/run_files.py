@@ -19,6 +19,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import platform
+import subprocess
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -132,6 +135,44 @@ def final_eval_return(eval_return: Iterable[float | None]) -> float | None:
     values = list(eval_return)
     last = values[-1] if values else None
     return float(last) if last is not None and math.isfinite(last) else None
+
+
+def cpu_model() -> str:
+    """The CPU model: ``model name`` of ``/proc/cpuinfo``, else ``platform.processor()``."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine_description() -> dict[str, Any]:
+    """This machine: CPU model, logical cores, platform and Python (no host name)."""
+    return {
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+    }
+
+
+def git_commit(path: Path) -> dict[str, Any] | None:
+    """The commit of the git checkout holding ``path`` and whether it has changes; ``None`` if none."""
+    where = path if path.is_dir() else path.parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(where), *args], capture_output=True, text=True, check=True, timeout=30
+        ).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": dirty}
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, float | None]]:

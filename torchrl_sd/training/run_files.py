@@ -76,6 +76,8 @@ SUMMARY_FIELDS: tuple[str, ...] = (
     "final_eval_return",
     "peak_rss_mib",
     "error",
+    "code",  # {"commit": ..., "dirty": ...} of the recipe's checkout, or None outside git
+    "machine",  # CPU model, cores, platform and Python of the run's last segment
 )
 
 

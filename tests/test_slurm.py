@@ -68,6 +68,9 @@ def cluster_problem() -> str | None:
 PROBLEM = cluster_problem()
 pytestmark = [
     pytest.mark.slurm,
+    # one test at a time on the one-node cluster: under pytest-xdist, two of these side by side
+    # queue each other's jobs behind their own and break the timing each test relies on
+    pytest.mark.xdist_group("slurm"),
     pytest.mark.skipif(PROBLEM is not None, reason=f"SLURM tests skipped: {PROBLEM}"),
 ]
 

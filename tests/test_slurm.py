@@ -74,8 +74,10 @@ pytestmark = [
     pytest.mark.skipif(PROBLEM is not None, reason=f"SLURM tests skipped: {PROBLEM}"),
 ]
 
+ITERATIONS = 48
 SLURM = ("hydra/launcher=slurm", "hydra.launcher.partition=debug")
-#: Long enough (16 iterations of 512 frames, ~4 s) to be requeued in the middle.
+#: Long enough to be requeued in the middle: 48 iterations of 512 frames, 5 to 15 s. After the
+#: requeue the run has KillWait (2 s) before SIGKILL; a shorter run could finish in them.
 SHORT_RUN = (
     "env=hopper",
     "algo=sd_ppo",
@@ -83,7 +85,7 @@ SHORT_RUN = (
     "algo.frames_per_batch=512",
     "algo.minibatch_size=128",
     "algo.epochs=2",
-    *tiny(8192),
+    *tiny(ITERATIONS * 512),
 )
 
 
@@ -206,7 +208,7 @@ def test_requeued_job_resumes_and_ends_like_an_uninterrupted_run(tmp_path: Path)
         time.sleep(0.05)
     (job_id,) = job_ids(sweep_dir)
     subprocess.run(["scontrol", "requeue", job_id], check=True, timeout=30)
-    assert not (jobs[0] / "summary.json").exists(), "the run ended before it was requeued"
+    assert rows_written(jobs[0]) < ITERATIONS - 10, "the run is too near its end to be requeued"
 
     result = finish(sweep)
     assert result.returncode == 0, describe(result)
@@ -216,9 +218,11 @@ def test_requeued_job_resumes_and_ends_like_an_uninterrupted_run(tmp_path: Path)
     resumed = re.search(r"resuming \S+ from iteration (\d+)", log)
     assert resumed, log[-3000:]
     # SIGTERM, then SIGKILL KillWait (2) seconds later: a few more iterations may have run
-    assert 3 <= int(resumed.group(1)) < 16, resumed.group(0)
+    assert 3 <= int(resumed.group(1)) < ITERATIONS, resumed.group(0)
     run = run_dirs(sweep_dir)[0]
-    check_completed_run(run, algo="sd_ppo", env_name="Hopper-v5", frames=8192, frames_per_batch=512)
+    check_completed_run(
+        run, algo="sd_ppo", env_name="Hopper-v5", frames=ITERATIONS * 512, frames_per_batch=512
+    )
     (twin,) = run_dirs(local / "multirun")
     assert metrics_without_wall_time(run) == metrics_without_wall_time(twin)
 

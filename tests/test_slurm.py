@@ -234,14 +234,15 @@ def test_job_past_its_time_limit_is_requeued_and_completes(tmp_path: Path) -> No
     # timeout_min=1 is SLURM's smallest limit. SLURM sends the signal at its time-limit check
     # (every 30 s) once less than signal_delay_s + 30 s remain: with signal_delay_s=1, 29 to
     # 59 s into each start, when submitit's handler is in place (at 30, a start was signalled
-    # 16 s in and killed by it). The run takes about a minute (60 iterations of 2048 frames),
-    # more than the first start's share, so it times out at least once.
+    # 16 s in and killed by it). The run takes about two minutes on an idle 2-core machine (120
+    # iterations of 2048 frames), more than a start's share, so it times out at least once; at
+    # 60 iterations an idle machine finished it inside the first start.
     run = (
         "env=hopper",
         "algo=sd_ppo",
         "seed=0",
         "algo.epochs=2",
-        *tiny(122880),
+        *tiny(245760),
     )
     # max_num_timeout=10, not 5: on a loaded machine a start may get only a few iterations done
     limits = (
@@ -255,7 +256,7 @@ def test_job_past_its_time_limit_is_requeued_and_completes(tmp_path: Path) -> No
     reference = start_recipe(local, "-m", *run)
     sweep = start_recipe(on_slurm, "-m", *SLURM, *limits, *run)
     try:  # each start takes a minute; on a loaded machine it takes several
-        stdout, stderr = sweep.communicate(timeout=600)
+        stdout, stderr = sweep.communicate(timeout=900)
     finally:
         sweep.kill()
     result = subprocess.CompletedProcess(sweep.args, sweep.returncode, stdout, stderr)
@@ -270,7 +271,7 @@ def test_job_past_its_time_limit_is_requeued_and_completes(tmp_path: Path) -> No
     assert restarts(job_id) == timeouts, log[-3000:]
     assert log.count("resuming ") == timeouts, log[-3000:]
     (run_dir,) = run_dirs(sweep_dir)
-    check_completed_run(run_dir, algo="sd_ppo", env_name="Hopper-v5", frames=122880)
+    check_completed_run(run_dir, algo="sd_ppo", env_name="Hopper-v5", frames=245760)
     (twin,) = run_dirs(local / "multirun")
     assert metrics_without_wall_time(run_dir) == metrics_without_wall_time(twin)
 

@@ -19,7 +19,8 @@ extensions = [
 ]
 
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
-exclude_patterns = ["_build"]
+# the report folders under results/ hold data and their own notes, not pages
+exclude_patterns = ["_build", "results/**/*.md"]
 
 # Google-style docstrings (Args:, Keyword Args:, Returns:, Examples:)
 napoleon_google_docstring = True

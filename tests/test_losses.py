@@ -270,6 +270,30 @@ def test_a_mask_that_keeps_everything_changes_nothing():
     )
 
 
+@pytest.mark.parametrize("distribution", ["normal", "one_hot"])
+@pytest.mark.parametrize(
+    ("loss_class", "parent", "kwargs"),
+    [(SDClipPPOLoss, ClipPPOLoss, {"entropy_coeff": 0.01}), (SDESPOLoss, PPOLoss, {})],
+)
+def test_the_actor_runs_once_per_forward(distribution, loss_class, parent, kwargs):
+    """The mask reuses the forward's own actor pass: as many network calls as TorchRL's loss."""
+
+    def actor_calls(loss) -> int:
+        calls = []
+        handle = loss.actor_network.module[0].register_forward_hook(lambda *_: calls.append(1))
+        loss(batch)["loss_objective"].backward()
+        handle.remove()
+        return len(calls)
+
+    actor = make_actor(distribution)
+    batch = make_batch(actor)
+    kwargs = {"critic_network": make_critic(), "entropy_bonus": True, **kwargs}
+    parent_calls = actor_calls(parent(copy.deepcopy(actor), **kwargs))
+    assert parent_calls == 1
+    for delta in (None, 0.3):
+        assert actor_calls(loss_class(copy.deepcopy(actor), delta=delta, **kwargs)) == parent_calls
+
+
 def test_every_sample_dropped_keep_all_equals_undropped():
     actor, critic = make_actor("normal"), make_critic()
     ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)

@@ -666,6 +666,21 @@ def test_report_from_records_equals_report_from_runs(tmp_path: Path):
     assert first["wall_time"] == "12.5"
 
 
+def test_git_keeps_records_under_docs_results():
+    """A record written where the docs say (docs/results/<sweep>/runs/) is not ignored by git."""
+    import shutil
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    for path in ("docs/results/main1m/runs/algo=ppo,seed=0.run.json.gz", "docs/results/x/runs/r"):
+        check = subprocess.run(
+            ["git", "check-ignore", "--no-index", "-v", path], cwd=root, capture_output=True, text=True
+        )
+        assert check.returncode == 1, f"git ignores {path}: {check.stdout.strip()}"
+
+
 def test_archive_skips_unfinished_and_refuses_name_clashes(tmp_path: Path, capsys):
     write_run(tmp_path / "a" / "run", "dog-run", "ppo", 0, 1.0)
     write_run(tmp_path / "a" / "busy", "dog-run", "ppo", 1, 1.0, status=None)

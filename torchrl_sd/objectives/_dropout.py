@@ -58,6 +58,9 @@ ADDED_STATISTIC_KEYS: tuple[str, ...] = ("kl_approx", "ESS")
 # input. Not the user-facing ``sample_dropout_mask`` key: the hooks below must act only inside
 # the forward, not on a mask the input carries (``SDTRPOLoss.update_actor`` reads that one).
 _KEPT = "_sample_dropout_kept"
+# Where the forward hands TorchRL's forward the actor's pass it has already made (the log-ratio
+# the mask is computed from, with its graph), so that the actor runs once per minibatch.
+_ACTOR_PASS = "_sample_dropout_actor_pass"
 
 
 @dataclass
@@ -236,7 +239,15 @@ class SampleDropoutLossMixin:
         Selected before TorchRL's forward exponentiates it: an overflowing ratio (the very
         samples dropout removes) would otherwise be NaN in the backward pass of the masked mean.
         """
-        log_weight, dist, kl_approx, log_is_weight = super()._log_weight(tensordict, adv_shape)
+        actor_pass = tensordict.get(_ACTOR_PASS, default=None)
+        if actor_pass is None:
+            log_weight, dist, kl_approx, log_is_weight = super()._log_weight(tensordict, adv_shape)
+        else:
+            log_weight, kl_approx = actor_pass["log_weight"], actor_pass["kl_approx"]
+            log_is_weight = actor_pass.get("log_is_weight", default=None)
+            # the actor wrote its distribution's parameters into the pass: building the
+            # distribution from them is the same distribution, without a second network forward
+            dist = self.actor_network.build_dist_from_params(actor_pass["input"])
         kept = tensordict.get(_KEPT, default=None)
         if kept is not None:
             log_weight = torch.where(self._expand_loss_mask(kept, log_weight), log_weight, 0)
@@ -389,6 +400,32 @@ class SampleDropoutLossMixin:
         """
         return super().forward(tensordict)
 
+    def _actor_pass(
+        self, tensordict: TensorDictBase, adv_shape: torch.Size
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The actor's one pass of the forward: the detached log-ratio, KL estimate and IS weight.
+
+        The pass runs on a copy of the input, so that the parent's forward still finds the
+        behaviour policy's distribution parameters there (``KLPENPPOLoss``'s KL reads them). It
+        is kept, with its graph, in ``tensordict`` for the parent's call of :meth:`_log_weight`;
+        an actor that cannot rebuild its distribution from parameters is run again there.
+        """
+        actor_input = tensordict.copy()
+        log_weight, _, kl_approx, log_is_weight = super()._log_weight(actor_input, adv_shape)
+        if hasattr(self.actor_network, "build_dist_from_params"):
+            actor_pass = {
+                "input": actor_input,
+                "log_weight": log_weight,
+                "kl_approx": kl_approx,
+            }
+            if log_is_weight is not None:
+                actor_pass["log_is_weight"] = log_is_weight
+            tensordict.set(_ACTOR_PASS, TensorDict(actor_pass, batch_size=tensordict.batch_size))
+        # copies, not detached views: AOTAutograd rejects a view of a tensor whose graph is
+        # still in use when Dynamo breaks the forward into several graphs (OneHotCategorical)
+        detached = None if log_is_weight is None else log_is_weight.detach().clone()
+        return log_weight.detach().clone(), kl_approx.detach().clone(), detached
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """TorchRL's forward over the kept samples, and the diagnostics of docs/theory.md.
@@ -402,11 +439,7 @@ class SampleDropoutLossMixin:
         if estimated and self.advantage_norm is not None:
             # TorchRL's forward updates the return statistics when it estimates the advantage
             self._scale_advantage(advantage, tensordict, update=True)
-        with torch.no_grad():
-            # on a copy, so that the parent's forward finds the input's distribution parameters
-            log_weight, _, kl_approx, log_is_weight = self._log_weight(
-                tensordict.copy(), adv_shape=advantage.shape[:-1]
-            )
+        log_weight, kl_approx, log_is_weight = self._actor_pass(tensordict, advantage.shape[:-1])
         valid = self._validity_mask(tensordict, log_weight)
         kept = self._kept_mask(tensordict, log_weight, valid)
         if kept is not None:

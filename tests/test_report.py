@@ -676,7 +676,10 @@ def test_git_keeps_records_under_docs_results():
         pytest.skip("not a git checkout")
     for path in ("docs/results/main1m/runs/algo=ppo,seed=0.run.json.gz", "docs/results/x/runs/r"):
         check = subprocess.run(
-            ["git", "check-ignore", "--no-index", "-v", path], cwd=root, capture_output=True, text=True
+            ["git", "check-ignore", "--no-index", "-v", path],
+            cwd=root,
+            capture_output=True,
+            text=True,
         )
         assert check.returncode == 1, f"git ignores {path}: {check.stdout.strip()}"
 

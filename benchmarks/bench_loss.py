@@ -265,6 +265,10 @@ def main(argv: list[str] | None = None) -> None:
                 sd_loss.actor_network, size, seed=size, log_prob_noise=0.5, n_obs=n_obs
             )
             kept = float(sd_loss.dropout_mask(data).float().mean())
+            if mode != "eager":
+                # each pair compiles afresh: the steps of all pairs share one code object, whose
+                # cache of compiled graphs (torch._dynamo.config.recompile_limit, 8) they exhaust
+                torch._dynamo.reset()
             if mode == "step":
                 steps = fused_step(sd_loss, data), fused_step(base_loss, data)
             else:

@@ -40,7 +40,7 @@ FAMILY = {
     "ALE/Pong-v5": "atari",
     "Pendulum-v1": "mujoco",
 }
-BASELINE = {"ppo": "ppo", "sd_ppo": "ppo"}
+BASELINE = {"ppo": "ppo", "sd_ppo": "ppo", "sd_ppo_quantile": "ppo"}
 
 
 def write_run(
@@ -369,6 +369,30 @@ def test_rliable_agrees_with_the_former_hand_written_estimators(metric: str):
     assert estimate == pytest.approx(HAND_WRITTEN[metric][0], abs=1e-12)
     # the intervals: the same bootstrap, other random numbers (Monte Carlo error about 0.01)
     assert (low, high) == pytest.approx(HAND_WRITTEN[metric][1:], abs=0.02)
+
+
+def test_versus_adds_a_probability_of_improvement_by_hand(tmp_path: Path, capsys):
+    """--versus X:Y: P(X > Y) per task over all pairs of seeds, ties counting a half."""
+    finals = {"ppo": [1.0, 2.0], "sd_ppo": [3.0, 4.0], "sd_ppo_quantile": [4.0, 5.0]}
+    for algo, values in finals.items():
+        for seed, final in enumerate(values):
+            write_run(tmp_path / "runs" / f"{algo}_{seed}", "dog-run", algo, seed, final)
+    out = tmp_path / "out"
+    args = [str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "50"]
+    assert main([*args, "--versus", "sd_ppo_quantile:sd_ppo", "--versus", "nope:ppo"]) == 0
+    poi = {
+        (r["algo"], r["baseline"]): float(r["estimate"])
+        for r in read_csv(out / "aggregates.csv")
+        if r["metric"] == "probability_of_improvement"
+    }
+    # 4 > 3, 4 = 4 (a half), 5 > 3, 5 > 4: 3.5 of 4
+    assert poi[("sd_ppo_quantile", "sd_ppo")] == pytest.approx(3.5 / 4)
+    assert poi[("sd_ppo", "ppo")] == pytest.approx(1.0)
+    assert ("nope", "ppo") not in poi
+    assert "--versus nope:ppo: no run labelled nope" in (out / "aggregates.md").read_text()
+    with pytest.raises(SystemExit):
+        main([*args, "--versus", "sd_ppo"])
+    assert "expected two labels as X:Y, got 'sd_ppo'" in capsys.readouterr().err
 
 
 def test_rliable_probability_of_improvement_agrees_with_the_former_one():

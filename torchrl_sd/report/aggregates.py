@@ -7,6 +7,7 @@ returns and writes ``aggregates.md``/``aggregates.csv``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,16 +107,28 @@ def normalised_groups(cells: Cells) -> tuple[list[ScoreGroup], list[str]]:
 
 
 def aggregate_rows(
-    cells: Cells, reps: int = 5000, seed: int = 0
+    cells: Cells,
+    reps: int = 5000,
+    seed: int = 0,
+    versus: Sequence[tuple[str, str]] = (),
 ) -> tuple[list[dict[str, Any]], list[str]]:
     """Rows of ``aggregates.csv`` (:data:`AGGREGATE_COLUMNS`) and notes.
 
     Per group of tasks and label: IQM, mean and median of the normalised final returns of all runs
     with stratified-bootstrap 95% intervals; for Atari also the mean and median over games of the
     per-game mean human-normalised score; per SD-variant/baseline pair the probability of
-    improvement over the common tasks (raw final returns: it does not depend on the normalisation).
+    improvement over the common tasks (raw final returns: it does not depend on the normalisation),
+    and the same for each further ``(label, other label)`` pair of ``versus`` (a criterion against
+    the fixed threshold, say).
     """
     groups, notes = normalised_groups(cells)
+    compared = cells.ordered_pairs()
+    for pair in versus:
+        missing = [label for label in pair if label not in cells.labels]
+        if missing:
+            notes.append(f"--versus {pair[0]}:{pair[1]}: no run labelled {', '.join(missing)}")
+        elif pair not in compared:
+            compared.append(pair)
     rows: list[dict[str, Any]] = []
     for group in groups:
         metrics = GROUP_METRICS | (ATARI_METRICS if group.name == "atari" else {})
@@ -147,7 +160,7 @@ def aggregate_rows(
         poi_groups.append(("all", cells.envs))
     for name, envs in poi_groups:
         raw = counted_by_task(cells, envs)
-        for variant, baseline in cells.ordered_pairs():
+        for variant, baseline in compared:
             x, y = raw.get(variant, {}), raw.get(baseline, {})
             common = set(x) & set(y)
             if not common:

@@ -24,6 +24,14 @@ EXIT_BAD_INPUT = 2
 ARCHIVE_COMMAND = "archive"
 
 
+def _label_pair(text: str) -> tuple[str, str]:
+    """``"X:Y"`` as ``("X", "Y")``, for ``--versus``."""
+    first, sep, second = text.partition(":")
+    if not sep or not first or not second or ":" in second:
+        raise argparse.ArgumentTypeError(f"expected two labels as X:Y, got {text!r}")
+    return first, second
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the report."""
     parser = argparse.ArgumentParser(
@@ -52,6 +60,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="KEY",
         help="config key (e.g. algo.dropout.delta) whose values split an algorithm into columns; repeatable",
+    )
+    parser.add_argument(
+        "--versus",
+        action="append",
+        default=[],
+        type=_label_pair,
+        metavar="X:Y",
+        help="also give the probability that algorithm label X improves on label Y (besides each "
+        "variant against its baseline), e.g. sd_ppo_quantile:sd_ppo; repeatable",
     )
     parser.add_argument(
         "--reps", type=int, default=5000, help="bootstrap replicates (default 5000)"
@@ -106,6 +123,7 @@ def write_report(
     reps: int = 5000,
     seed: int = 0,
     figures: bool = True,
+    versus: Sequence[tuple[str, str]] = (),
 ) -> dict[str, object]:
     """Read the runs under ``dirs`` and write the report into ``out``.
 
@@ -117,6 +135,7 @@ def write_report(
         reps: bootstrap replicates of every interval.
         seed: seed of the bootstrap.
         figures: write the figures (needs matplotlib).
+        versus: further ``(label, other label)`` pairs of the probability of improvement.
 
     Returns:
         A summary: ``runs``, ``counted``, ``files`` (the paths written) and ``warnings``.
@@ -145,7 +164,7 @@ def write_report(
     diagnostic_rows = diagnostics.diagnostics_rows(cells)
     write("diagnostics.md", diagnostics.render_diagnostics(diagnostic_rows, reps))
     write_table("diagnostics.csv", diagnostics.diagnostics_columns(), diagnostic_rows)
-    aggregate, notes = aggregates.aggregate_rows(cells, reps=reps, seed=seed)
+    aggregate, notes = aggregates.aggregate_rows(cells, reps=reps, seed=seed, versus=versus)
     write("aggregates.md", aggregates.render_aggregates(aggregate, notes, reps, seed))
     write_table("aggregates.csv", aggregates.AGGREGATE_COLUMNS, aggregate)
     comparison = paper_comparison.render_paper_comparison(cells, aggregate)
@@ -213,6 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         reps=args.reps,
         seed=args.seed,
         figures=not args.no_figures,
+        versus=args.versus,
     )
     for warning in summary["warnings"]:
         print(f"report: warning: {warning}", file=sys.stderr)

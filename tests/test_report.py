@@ -630,6 +630,29 @@ def test_diagnostics_by_hand(report: Path):
     assert "## HalfCheetah-v5" in text and "| sd_ppo | 3 | 0.65 [0.65, 0.65] |" in text
 
 
+def test_after_step_diagnostics_by_hand(tmp_path: Path):
+    """Runs with diagnostics.after_step: the mean over iterations of the *_after columns."""
+    metrics = (
+        "iteration,frames,train_return,ratio_max_after,ratio_min_after,ratio_deviation_after\n"
+    )
+    metrics += "0,2048,1.0,1.5,0.5,0.1\n1,4096,2.0,2.0,0.8,0.3\n"
+    write_run(tmp_path / "runs" / "a", "dog-run", "sd_ppo", 0, 1.0, metrics=metrics)
+    write_run(tmp_path / "runs" / "b", "dog-run", "ppo", 0, 1.0)  # never logged them
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "10"]) == 0
+    rows = {r["algo"]: r for r in read_csv(out / "diagnostics.csv")}
+    after = rows["sd_ppo"]
+    assert float(after["ratio_deviation_after_mean"]) == pytest.approx(0.2)
+    assert float(after["log_ratio_max_after_mean"]) == pytest.approx(
+        (np.log(1.5) + np.log(2.0)) / 2
+    )
+    assert float(after["log_ratio_min_after_mean"]) == pytest.approx(
+        (np.log(0.5) + np.log(0.8)) / 2
+    )
+    assert rows["ppo"]["ratio_deviation_after_mean"] == ""
+    assert "ratio_deviation_after" in (out / "diagnostics.md").read_text()
+
+
 def test_run_diagnostic_skips_non_finite(tmp_path: Path):
     from torchrl_sd.report.diagnostics import run_diagnostic
 

@@ -2,7 +2,8 @@
 
 The diagnostics are those of sample dropout: the variance of the surrogate objective over the kept
 samples, the range and the mean bias of the probability ratios, the kept fraction and ESPO's
-early-stop step (``metrics.csv`` columns; see ``docs/theory.md``).
+early-stop step, and, for runs with ``diagnostics.after_step=true``, the ratio deviation and range
+after each step (``metrics.csv`` columns; see ``docs/theory.md``).
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ DIAGNOSTIC_SUMMARIES: tuple[str, ...] = (
     "log_ratio_min",
     "kept_fraction",
     "early_stop_step",
+    "ratio_deviation_after",
+    "log_ratio_max_after",
+    "log_ratio_min_after",
 )
 #: The statistics of each summary over the runs of a cell, as ``<name>_<statistic>`` columns.
 SUMMARY_STATISTICS: tuple[str, ...] = ("mean", "std", "ci_low", "ci_high")

@@ -37,6 +37,20 @@ DIAGNOSTICS: tuple[tuple[str, tuple[str, ...], str, str, str], ...] = (
     ("ratio mean bias  mean(r) - 1", ("ratio_mean_bias",), "identity", "linear", "mean(r) - 1"),
     ("kept fraction", ("kept_fraction",), "identity", "linear", "fraction"),
     ("early stop step (ESPO)", ("early_stop_step",), "identity", "linear", "step"),
+    (
+        "log ratio range after the step (max solid, min dashed)",
+        ("ratio_max_after", "ratio_min_after"),
+        "log",
+        "linear",
+        "log r",
+    ),
+    (
+        "ratio deviation after the step  mean|r - 1|",
+        ("ratio_deviation_after",),
+        "identity",
+        "linear",
+        "mean|r - 1|",
+    ),
 )
 
 

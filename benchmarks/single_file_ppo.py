@@ -26,7 +26,11 @@ NumPy arrays, plain tensors and one ``nn.Module``: no TensorDict, no TorchRL. It
         --total-frames 20480 --delta 1.0 --seed 0 --threads 1
 
 prints one JSON object: frames, wall, collection and update seconds, gradient steps, the mean
-return of the last episodes.
+return of the last episodes. With ``--run-dir DIR`` it also writes a run directory that
+``recipes/report.py`` reads beside the recipe's runs (``config.yaml``, ``metrics.csv`` with one
+row per iteration, written as it goes, and ``summary.json`` at the end), so that its final return
+has the recipe's definition: the mean over the last 10 iterations of the mean return of the
+episodes that ended in each.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -205,9 +210,10 @@ def collect(
     agent: Agent,
     rollout: Rollout,
     obs: np.ndarray,
-    episode_returns: deque[float],
+    episode_returns: list[float],
 ) -> np.ndarray:
-    """Fill ``rollout`` from ``obs``; return the observation to continue from."""
+    """Fill ``rollout`` from ``obs``, appending the returns of the episodes that end; return the
+    observation to continue from."""
     for step in range(rollout.obs.shape[0]):
         rollout.obs[step] = obs
         action, logprob = agent.sample(torch.from_numpy(obs))
@@ -360,6 +366,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     iterations = args.total_frames // frames_per_batch
     rollout = Rollout.empty(args.num_steps, args.num_envs, n_obs, n_act)
     episode_returns: deque[float] = deque(maxlen=10)
+    run_files = RunDirectory(args) if args.run_dir is not None else None
     collect_seconds = gae_seconds = update_seconds = 0.0
     gradient_steps, kept_fractions = 0, []
     second_iteration_end = 0.0
@@ -371,7 +378,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         if args.lr_decay:
             optimizer.param_groups[0]["lr"] = args.lr * (1 - iteration / iterations)
         t0 = time.perf_counter()
-        obs = collect(envs, agent, rollout, obs, episode_returns)
+        ended: list[float] = []
+        obs = collect(envs, agent, rollout, obs, ended)
+        episode_returns.extend(ended)
         t1 = time.perf_counter()
         advantages, returns = compute_gae(agent, rollout, args.gamma, args.lmbda)
         t2 = time.perf_counter()
@@ -386,9 +395,21 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         kept_fractions.append(kept_fraction)
         if iteration == 1:
             second_iteration_end = time.perf_counter()
+        if run_files is not None:
+            run_files.log(
+                iteration=iteration,
+                frames=(iteration + 1) * frames_per_batch,
+                wall_time=time.perf_counter() - started,
+                train_return=float(np.mean(ended)) if ended else None,
+                train_episodes=len(ended),
+                kept_fraction=kept_fraction,
+                lr=optimizer.param_groups[0]["lr"],
+            )
     wall = time.perf_counter() - started
     envs.close()
     frames = iterations * frames_per_batch
+    if run_files is not None:
+        run_files.finish(frames, wall)
     return {
         "implementation": "single-file",
         "frames": frames,
@@ -407,6 +428,55 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "final_return": float(np.mean(episode_returns)) if episode_returns else None,
         "episodes_in_final_return": len(episode_returns),
     }
+
+
+class RunDirectory:
+    """The run directory of ``--run-dir``, in the recipe's layout (``recipes/report.py`` reads it)."""
+
+    columns = ("iteration", "frames", "wall_time", "train_return", "train_episodes")
+    columns += ("kept_fraction", "lr")
+    final_window = 10  # iterations, as torchrl_sd.training.run_files.final_return
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.path = Path(args.run_dir)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.args = args
+        self.name = "single_file_ppo" if args.delta is None else "single_file_sd_ppo"
+        config = {
+            "algo": {"name": self.name, "baseline": self.name, "family": "ppo"},
+            "env": {"name": args.env_id, "family": "mujoco"},
+            "seed": args.seed,
+            "total_frames": args.total_frames,
+            "single_file_ppo": vars(args),
+        }
+        (self.path / "config.yaml").write_text(json.dumps(config, indent=2) + "\n")  # YAML 1.2
+        self.returns: list[float] = []
+        with open(self.path / "metrics.csv", "w") as handle:
+            handle.write(",".join(self.columns) + "\n")
+
+    def log(self, **row: Any) -> None:
+        """Append one iteration's row (flushed, so a killed run keeps its rows)."""
+        if row["train_return"] is not None:
+            self.returns.append(row["train_return"])
+        cells = ("" if row[c] is None else str(row[c]) for c in self.columns)
+        with open(self.path / "metrics.csv", "a") as handle:
+            handle.write(",".join(cells) + "\n")
+
+    def finish(self, frames: int, wall: float) -> None:
+        """Write ``summary.json``: the run completed."""
+        last = self.returns[-self.final_window :]
+        summary = {
+            "status": "completed",
+            "algo": self.name,
+            "env": self.args.env_id,
+            "seed": self.args.seed,
+            "frames": frames,
+            "wall_time": wall,
+            "final_return": float(np.mean(last)) if last else None,
+            "machine": machine_info(),
+            "error": None,
+        }
+        (self.path / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -436,6 +506,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--run-dir", help="also write a run directory that recipes/report.py reads (see above)"
+    )
     parser.add_argument("--machine", action="store_true", help="add the machine to the JSON")
     args = parser.parse_args(argv)
     frames_per_batch = args.num_envs * args.num_steps

@@ -5,10 +5,13 @@ Only that they finish and print their tables is checked; no timing is asserted.
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 TIMEOUT_S = 300
@@ -49,6 +52,30 @@ def test_single_file_ppo_prints_its_json(tmp_path: Path) -> None:
     assert out["gradient_steps"] == 2 * 2 * (64 // 32)
     for key in ("wall_seconds", "fps", "collect_seconds", "update_seconds", "final_return"):
         assert key in out
+
+
+def test_single_file_ppo_run_dir_reads_as_a_run(tmp_path: Path) -> None:
+    """--run-dir: a run the report reads, whose final return is the recipe's definition."""
+    from torchrl_sd.report.runs import load_run
+
+    args = ["--env-id=InvertedPendulum-v5", "--num-steps=64", "--minibatch-size=32"]
+    args += ["--total-frames=768", "--epochs=1", "--threads=1", "--seed=3"]
+    result = run("single_file_ppo.py", *args, f"--run-dir={tmp_path / 'run'}", cwd=tmp_path)
+    check(result)
+    with open(tmp_path / "run" / "metrics.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["frames"]) for r in rows] == [64 * (i + 1) for i in range(12)]
+    returns = [float(r["train_return"]) for r in rows if r["train_return"]]
+    assert len(returns) >= 10  # a random pole falls within a few dozen steps
+    run_ = load_run(tmp_path / "run")
+    assert run_.problems == [] and run_.warnings == []
+    assert (run_.status, run_.algo, run_.env, run_.seed) == (
+        "completed",
+        "single_file_ppo",
+        "InvertedPendulum-v5",
+        3,
+    )
+    assert run_.final_return == pytest.approx(sum(returns[-10:]) / 10)
 
 
 def test_bench_end_to_end_smoke(tmp_path: Path) -> None:

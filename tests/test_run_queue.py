@@ -1,0 +1,61 @@
+"""scripts/run_queue.sh: runs a queue, archives each finished run, skips it the next time."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from recipe_helpers import TIMEOUT_S, tiny
+
+from torchrl_sd.report.runs import load_run
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "run_queue.sh"
+
+
+def run_queue(queue: Path, runs: Path, records: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    return subprocess.run(
+        ["bash", str(SCRIPT), str(queue), str(ROOT), str(runs), str(records), "1"],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+        env=env,
+    )
+
+
+def test_a_queue_runs_archives_and_skips_what_is_done(tmp_path: Path) -> None:
+    queue = tmp_path / "queue.txt"
+    overrides = " ".join([*tiny(), "compile=false", "algo.epochs=1"])
+    queue.write_text(f"# seed env algo overrides\n0 hopper ppo {overrides}\n\n")
+    runs, records = tmp_path / "runs", tmp_path / "records"
+    result = run_queue(queue, runs, records)
+    assert result.returncode == 0, result.stderr
+    run_dir = runs / "hopper" / "ppo" / "seed_0"
+    assert (run_dir / "summary.json").exists()
+    record = records / "hopper" / "ppo" / "seed_0.run.json.gz"
+    run = load_run(record)
+    assert (run.status, run.algo, run.env, run.seed) == ("completed", "ppo", "Hopper-v5", 0)
+    done = (runs / "done.txt").read_text().splitlines()
+    assert len(done) == 1 and " rc=0 hopper ppo seed=0 " in done[0]
+
+    assert run_queue(queue, runs, records).returncode == 0  # a finished run is skipped
+    assert (runs / "done.txt").read_text().splitlines() == done
+    # and so is one whose record alone is there (the sweep goes on on a new machine)
+    shutil.rmtree(run_dir)
+    assert run_queue(queue, runs, records).returncode == 0
+    assert (runs / "done.txt").read_text().splitlines() == done and not run_dir.exists()
+    # after STOP nothing new starts
+    queue.write_text(f"0 hopper ppo {overrides}\n1 hopper ppo {overrides}\n")
+    (runs / "STOP").touch()
+    assert run_queue(queue, runs, records).returncode == 0
+    assert (runs / "done.txt").read_text().splitlines() == done
+    assert not (runs / "hopper" / "ppo" / "seed_1").exists()
+
+
+def test_a_missing_queue_is_refused(tmp_path: Path) -> None:
+    result = run_queue(tmp_path / "nope.txt", tmp_path / "runs", tmp_path / "records")
+    assert result.returncode == 2 and "nope.txt does not exist" in result.stderr

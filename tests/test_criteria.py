@@ -313,6 +313,18 @@ def test_compiled_step_with_a_criterion_equals_the_eager_step(make_criterion, re
         ),
         (lambda: AdaptiveThreshold(0.5, target=0.9, measure="kl"), "measure must be one of"),
         (lambda: AdaptiveThreshold(0.5, target=0.9, factor=0.5), "factor must be greater"),
+        (
+            lambda: AdaptiveThreshold(0.5, target=0.9, factor=float("inf")),
+            "factor must be greater than 1, got inf",
+        ),
+        (
+            lambda: AdaptiveThreshold(0.5, target=0.9, tolerance=0.5),
+            "tolerance must be at least 1, got 0.5",
+        ),
+        (
+            lambda: AdaptiveThreshold(0.5, target=0.9, tolerance="2"),
+            "tolerance must be at least 1, got '2'",
+        ),
         (lambda: VarianceTargetThreshold(-1.0), "target must be a positive"),
         (lambda: QuantileThreshold(0.0), r"q must be a number in \(0, 1\]"),
     ],

@@ -59,3 +59,18 @@ def check_bool(name: str, value: Any) -> None:
     """Raise unless ``value`` is ``True`` or ``False``."""
     if not isinstance(value, bool):
         raise ValueError(f"{name} must be true or false, got {value!r}.")
+
+
+def check_adaptation_band(factor: Any, tolerance: Any) -> None:
+    """Raise unless an adaptive rule's ``factor`` is > 1 and its ``tolerance`` >= 1 (finite).
+
+    Examples:
+        >>> check_adaptation_band(1.5, 0.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: tolerance must be at least 1, got 0.5.
+    """
+    if not _is_number(factor) or not 1 < factor < math.inf:
+        raise ValueError(f"factor must be greater than 1, got {factor!r}.")
+    if not _is_number(tolerance) or not 1 <= tolerance < math.inf:
+        raise ValueError(f"tolerance must be at least 1, got {tolerance!r}.")

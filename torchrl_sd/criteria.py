@@ -16,7 +16,7 @@ from typing import Literal
 
 import torch
 
-from torchrl_sd.checks import check_choice, check_fraction, check_positive
+from torchrl_sd.checks import check_adaptation_band, check_choice, check_fraction, check_positive
 from torchrl_sd.masks import (
     Side,
     adapted_threshold,
@@ -179,11 +179,7 @@ class AdaptiveThreshold(DropoutCriterion):
             check_fraction("target", target, include_one=False)
         else:
             check_positive("target", target)
-        # the band rule checks factor and tolerance: fail now, not at the first minibatch
-        adapted_threshold(
-            torch.tensor(1.0), torch.tensor(1.0), 1.0, loosen_when_above=True, factor=factor,
-            tolerance=tolerance,
-        )  # fmt: skip
+        check_adaptation_band(factor, tolerance)
         super().__init__()
         self.target = target
         self.measure = measure

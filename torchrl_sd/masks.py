@@ -11,7 +11,7 @@ from typing import Literal
 
 import torch
 
-from torchrl_sd.checks import check_choice, check_fraction, check_positive
+from torchrl_sd.checks import check_adaptation_band, check_choice, check_fraction, check_positive
 
 Side = Literal["both", "left", "right"]
 OnEmpty = Literal["keep_all", "skip"]
@@ -264,10 +264,7 @@ def adapted_threshold(
         tensor(0.5000)
     """
     check_positive("target", target)
-    if not factor > 1:
-        raise ValueError(f"factor must be greater than 1, got {factor!r}.")
-    if not tolerance >= 1:
-        raise ValueError(f"tolerance must be at least 1, got {tolerance!r}.")
+    check_adaptation_band(factor, tolerance)
     above = measured > tolerance * target
     below = measured < target / tolerance
     up = above if loosen_when_above else below

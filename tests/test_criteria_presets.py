@@ -61,6 +61,11 @@ def test_the_fixed_criterion_is_the_paper_s_delta():
             ("algo=sd_ppo_adaptive", "algo.dropout.adaptive_target=1"),
             r"algo\.dropout\.adaptive_target.*\b1\b",
         ),
+        (
+            ("algo=sd_trpo", "algo.dropout.criterion=variance"),
+            r"algo\.dropout\.criterion.*'variance'",
+        ),
+        (("algo=trpo", "algo.dropout.criterion=adaptive"), r"algo\.dropout\.rho.*None"),
     ],
 )
 def test_bad_criterion_settings_are_one_line_errors(overrides, message):
@@ -73,3 +78,20 @@ def test_a_criterion_without_delta_may_compute_its_mask_in_the_buffer():
     validate_config(composed("algo=ppo", "algo.dropout.criterion=quantile", "dropout_mask=buffer"))
     with pytest.raises(ConfigError, match="dropout_mask='buffer' needs sample dropout"):
         validate_config(composed("algo=ppo", "dropout_mask=buffer"))
+
+
+@pytest.mark.parametrize(
+    ("criterion", "kind", "setting"),
+    [
+        ("quantile", QuantileThreshold, ("q", 0.9)),
+        ("adaptive", AdaptiveThreshold, ("target", 0.95)),
+    ],
+)
+def test_sd_trpo_takes_the_criteria_that_read_a_kl(criterion, kind, setting):
+    cfg = composed("algo=sd_trpo", f"algo.dropout.criterion={criterion}")
+    validate_config(cfg)
+    loss = make_loss(cfg.algo, make_actor(), make_critic())
+    assert isinstance(loss.rho, kind) and getattr(loss.rho, setting[0]) == setting[1]
+    if kind is AdaptiveThreshold:  # starts at the env's rho
+        assert float(loss.rho.delta) == pytest.approx(cfg.env.trpo.rho)
+    assert make_loss(composed("algo=sd_trpo").algo, make_actor(), make_critic()).rho == 0.01

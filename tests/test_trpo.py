@@ -625,3 +625,85 @@ def test_functional_false_gives_the_same_update(distribution):
         torch.testing.assert_close(p, q)
     assert torch.equal(functional_info["sample_dropout_mask"], plain_info["sample_dropout_mask"])
     torch.testing.assert_close(functional_info["kl"], plain_info["kl"])
+
+
+# -- criteria beyond the paper on the per-state KL -----------------------------------------------
+
+
+def test_kl_quantile_mask_by_hand():
+    from torchrl_sd import kl_quantile_dropout_mask
+
+    kl = torch.tensor([0.03, 0.0, 0.01, 0.02, 0.05])
+    valid = torch.tensor([True, True, True, True, False])
+    # 4 valid states, ceil(0.5 * 4) = 2 kept: the KLs 0.0 and 0.01
+    expected = torch.tensor([False, True, True, False, False])
+    assert torch.equal(kl_quantile_dropout_mask(kl, 0.5, valid) & valid, expected)
+    # ceil(0.6 * 5) = 3 of all five: 0.0, 0.01, 0.02
+    assert torch.equal(
+        kl_quantile_dropout_mask(kl, 0.6), torch.tensor([False, True, True, True, False])
+    )
+
+
+def test_sd_trpo_quantile_is_the_fixed_rho_mask_that_keeps_as_many():
+    """QuantileThreshold(q) keeps the ceil(q n) states of smallest trial KL: the fixed-rho mask
+    at the rho that keeps that many."""
+    from torchrl_sd import QuantileThreshold
+
+    actor = make_actor("normal")
+    batch = make_sampled_batch(actor, n=64)
+    # on_empty="skip": a rho that keeps nothing keeps nothing, so the count grows with rho
+    settings = dict(max_kl=MAX_KL, on_empty="skip")
+    quantile = SDTRPOLoss(actor, make_critic(), rho=QuantileThreshold(0.5), **settings)
+    mask = quantile.dropout_mask(batch)
+    assert int(mask.sum()) == 32
+
+    def fixed_mask(rho: float) -> torch.Tensor:
+        return SDTRPOLoss(actor, make_critic(), rho=rho, **settings).dropout_mask(batch)
+
+    low, high = 1e-12, 1.0  # bisect on log rho for 32 kept
+    for _ in range(80):
+        middle = math.sqrt(low * high)
+        kept = int(fixed_mask(middle).sum())
+        if kept == 32:
+            break
+        low, high = (middle, high) if kept < 32 else (low, middle)
+    assert torch.equal(fixed_mask(middle), mask)
+
+
+def test_sd_trpo_adaptive_rho_moves_once_per_update_and_not_in_forward():
+    from torchrl_sd import AdaptiveThreshold, adapted_threshold
+
+    actor = make_actor("normal")
+    batch = make_sampled_batch(actor, n=64)
+    criterion = AdaptiveThreshold(0.005, target=0.9)
+    # on_empty="skip": the update's mask is the criterion's, whatever it keeps
+    loss = SDTRPOLoss(actor, make_critic(), rho=criterion, max_kl=MAX_KL, on_empty="skip")
+    assert "rho.delta" in loss.state_dict()
+    loss(batch)  # the forward reads the criterion only
+    assert float(criterion.delta) == pytest.approx(0.005)
+    info = loss.update_actor(batch)
+    kept = info["sample_dropout_mask"].float().mean()
+    assert float(kept) < 0.9 / 1.5  # half the trust region's mean KL drops many states ...
+    expected = adapted_threshold(torch.tensor(0.005), 1 - kept, 0.1, loosen_when_above=True)
+    assert float(criterion.delta) == pytest.approx(float(expected))  # ... so rho grows, once
+    assert float(criterion.delta) == pytest.approx(0.0075)
+    resumed = SDTRPOLoss(
+        copy.deepcopy(actor), make_critic(), rho=AdaptiveThreshold(0.005, target=0.9)
+    )
+    resumed.load_state_dict(loss.state_dict())  # the reached rho is restored with the loss
+    assert torch.equal(resumed.rho.delta, criterion.delta)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: __import__("torchrl_sd").VarianceTargetThreshold(1.0),
+        lambda: __import__("torchrl_sd").AdaptiveThreshold(
+            0.01, target=1.0, measure="surrogate_variance"
+        ),
+    ],
+)
+def test_sd_trpo_refuses_a_criterion_that_does_not_read_a_kl(make):
+    actor = make_actor("normal")
+    with pytest.raises(ValueError, match="does not apply to SD-TRPO's per-state KL"):
+        SDTRPOLoss(actor, make_critic(), rho=make())

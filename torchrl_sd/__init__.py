@@ -32,6 +32,7 @@ _EXPORTS: dict[str, str] = {
     "variance_target_dropout_mask": "torchrl_sd.masks",
     "apply_on_empty": "torchrl_sd.masks",
     "kl_dropout_mask": "torchrl_sd.masks",
+    "kl_quantile_dropout_mask": "torchrl_sd.masks",
     "ratio_dropout_mask": "torchrl_sd.masks",
     "conjugate_gradient": "torchrl_sd.natural_gradient",
     "effective_sample_size": "torchrl_sd.stats",

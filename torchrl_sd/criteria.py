@@ -20,6 +20,7 @@ from torchrl_sd.checks import check_adaptation_band, check_choice, check_fractio
 from torchrl_sd.masks import (
     Side,
     adapted_threshold,
+    kl_quantile_dropout_mask,
     quantile_dropout_mask,
     ratio_deviation,
     variance_target_dropout_mask,
@@ -40,6 +41,18 @@ class DropoutCriterion(torch.nn.Module):
     """
 
     needs_advantage: bool = False
+    #: whether :meth:`kl_mask` is defined: the criterion applies to SD-TRPO's per-state KL
+    applies_to_kl: bool = False
+
+    def kl_mask(
+        self, kl: torch.Tensor, valid: torch.Tensor | None, *, adapt: bool = True
+    ) -> torch.Tensor:
+        """The mask of kept states from the per-state ``KL(pi_old || pi)``, for SD-TRPO.
+
+        ``adapt=False`` reads the criterion without moving its state (a criterion that adapts
+        moves only with the update's own mask).
+        """
+        raise NotImplementedError(f"{type(self).__name__} does not apply to a per-state KL.")
 
     def forward(
         self,
@@ -69,10 +82,18 @@ class QuantileThreshold(DropoutCriterion):
         tensor([ True,  True, False, False])
     """
 
+    applies_to_kl = True
+
     def __init__(self, q: float) -> None:
         check_fraction("q", q)
         super().__init__()
         self.q = q
+
+    def kl_mask(
+        self, kl: torch.Tensor, valid: torch.Tensor | None, *, adapt: bool = True
+    ) -> torch.Tensor:
+        """The ``q`` valid states with the smallest KL (:func:`~torchrl_sd.masks.kl_quantile_dropout_mask`)."""
+        return kl_quantile_dropout_mask(kl, self.q, valid)
 
     def forward(
         self,
@@ -186,6 +207,8 @@ class AdaptiveThreshold(DropoutCriterion):
         self.factor = factor
         self.tolerance = tolerance
         self.needs_advantage = measure == "surrogate_variance"
+        # on SD-TRPO's per-state KL (``KL_i < delta``) only the kept fraction is measured
+        self.applies_to_kl = measure == "kept_fraction"
         self.register_buffer("delta", torch.tensor(float(initial)))
 
     @torch.no_grad()
@@ -199,16 +222,38 @@ class AdaptiveThreshold(DropoutCriterion):
         """The mask with the current ``delta``; then ``delta`` moves for the next minibatch."""
         # the paper's indicator with a tensor threshold: no host synchronisation in a graph
         kept = ratio_deviation(log_ratio, side) < self.delta.to(log_ratio.dtype)
-        in_scope = kept if valid is None else kept & valid
         if self.measure == "kept_fraction":
-            measured = 1 - masked_mean(in_scope.to(log_ratio.dtype), valid)
-            target, loosen_when_above = 1 - self.target, True
-        else:
-            if advantage is None:
-                raise ValueError("measure='surrogate_variance' needs the advantage, got None.")
-            surrogate = log_ratio.exp() * advantage
-            measured = masked_variance(surrogate, in_scope.expand_as(surrogate))
-            target, loosen_when_above = self.target, False
+            self._steer_kept_fraction(kept, valid)
+            return kept
+        if advantage is None:
+            raise ValueError("measure='surrogate_variance' needs the advantage, got None.")
+        surrogate = log_ratio.exp() * advantage
+        in_scope = kept if valid is None else kept & valid
+        self._steer(masked_variance(surrogate, in_scope.expand_as(surrogate)), self.target, False)
+        return kept
+
+    @torch.no_grad()
+    def kl_mask(
+        self, kl: torch.Tensor, valid: torch.Tensor | None, *, adapt: bool = True
+    ) -> torch.Tensor:
+        """``KL_i < delta`` (the paper's SD-TRPO indicator); then, with ``adapt``, ``delta`` moves."""
+        if not self.applies_to_kl:
+            raise NotImplementedError(
+                f"AdaptiveThreshold(measure={self.measure!r}) does not apply to a per-state KL; "
+                "measure='kept_fraction' does."
+            )
+        kept = kl.detach() < self.delta.to(kl.dtype)
+        if adapt:
+            self._steer_kept_fraction(kept, valid)
+        return kept
+
+    def _steer_kept_fraction(self, kept: torch.Tensor, valid: torch.Tensor | None) -> None:
+        """Steer the dropped share ``1 - kept`` of the valid samples toward ``1 - target``."""
+        in_scope = kept if valid is None else kept & valid
+        dropped = 1 - masked_mean(in_scope.to(self.delta.dtype), valid)
+        self._steer(dropped, 1 - self.target, True)
+
+    def _steer(self, measured: torch.Tensor, target: float, loosen_when_above: bool) -> None:
         self.delta.copy_(
             adapted_threshold(
                 self.delta,
@@ -219,7 +264,6 @@ class AdaptiveThreshold(DropoutCriterion):
                 tolerance=self.tolerance,
             )
         )
-        return kept
 
     def extra_repr(self) -> str:
         return f"target={self.target}, measure={self.measure!r}, factor={self.factor}"

@@ -164,7 +164,36 @@ def quantile_dropout_mask(
         tensor([ True,  True, False,  True,  True])
     """
     check_fraction("q", q)
-    deviation = ratio_deviation(log_ratio, side)
+    return _quantile_kept(ratio_deviation(log_ratio, side), q, valid)
+
+
+@torch.no_grad()
+def kl_quantile_dropout_mask(
+    kl: torch.Tensor, q: float, valid: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Keep the share ``q`` of the states with the smallest KL (SD-TRPO's indicator by quantile).
+
+    With ``KL_i = KL(pi_old(.|s_i) || pi(.|s_i))`` over the ``n`` valid states and ``KL_(k)`` the
+    k-th smallest, a state is kept when ``KL_i <= KL_(ceil(q * n))``: the quantile form of the
+    paper's ``KL_i < rho`` (:func:`kl_dropout_mask`), which drops about ``1 - q`` of the batch
+    whatever the size of the step. The loss ANDs the result with its validity mask.
+
+    Args:
+        kl: per-state KL, >= 0 (see :func:`torchrl_sd.stats.per_sample_kl`).
+        q: the kept share, in ``(0, 1]``.
+        valid: the states the quantile is taken over (``None``: every state).
+
+    Examples:
+        >>> import torch
+        >>> kl_quantile_dropout_mask(torch.tensor([0.0, 0.004, 0.02, 0.001]), q=0.5)
+        tensor([ True, False, False,  True])
+    """
+    check_fraction("q", q)
+    return _quantile_kept(kl.detach(), q, valid)
+
+
+def _quantile_kept(deviation: torch.Tensor, q: float, valid: torch.Tensor | None) -> torch.Tensor:
+    """``d_i <= d_(ceil(q n))`` over the ``n`` valid deviations; a zero deviation is always kept."""
     ranked, _, ranked_valid = _ranked(deviation, valid)
     count = ranked_valid.sum()
     last_kept = (torch.ceil(q * count).long() - 1).clamp(0, ranked.numel() - 1)

@@ -18,6 +18,10 @@ critic_steps: 80        # Adam steps of the value function per iteration
 max_grad_norm: null
 dropout:
   rho: null
+  # beyond the paper (docs/theory.md), on the per-state KL: fixed (the paper's KL_i < rho) | quantile | adaptive
+  criterion: fixed
+  quantile: 0.9         # criterion=quantile: the kept share of each batch (smallest trial KL)
+  adaptive_target: 0.95 # criterion=adaptive: the kept fraction rho (its start) is steered toward
   critic_dropout: false
   on_empty: keep_all
 early_stop_delta: null

@@ -11,6 +11,7 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from torchrl.objectives import PPOLoss
 
 from torchrl_sd.checks import check_fraction, check_positive, check_positive_int
+from torchrl_sd.criteria import DropoutCriterion
 from torchrl_sd.masks import OnEmpty, apply_on_empty, kl_dropout_mask
 from torchrl_sd.natural_gradient import (
     assign_flat_parameters,
@@ -65,7 +66,11 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
 
     Keyword Args:
         rho: the KL dropout threshold (default 0.01, the release's ``rho = max_kl``); ``None``
-            disables dropout.
+            disables dropout. A criterion that applies to a per-state KL (beyond the paper:
+            :class:`~torchrl_sd.QuantileThreshold`, which keeps the share ``q`` of the states
+            with the smallest trial KL, or :class:`~torchrl_sd.AdaptiveThreshold` with
+            ``measure="kept_fraction"``, whose ``delta`` is ``rho`` steered toward a kept
+            fraction, once per update) replaces the fixed ``rho``.
         max_kl: the trust-region radius (default 0.01, the release's MuJoCo setting).
         cg_iterations: conjugate-gradient iterations (default 10).
         cg_damping: Fisher damping (default 0.1).
@@ -112,7 +117,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         actor_network: ProbabilisticTensorDictSequential | None = None,
         critic_network: TensorDictModule | None = None,
         *,
-        rho: float | None = 0.01,
+        rho: float | DropoutCriterion | None = 0.01,
         max_kl: float = 0.01,
         cg_iterations: int = 10,
         cg_damping: float = 0.1,
@@ -132,14 +137,20 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         check_fraction("backtrack_coeff", backtrack_coeff, include_one=False)
         check_positive_int("cg_iterations", cg_iterations)
         check_positive_int("line_search_steps", line_search_steps)
-        self.rho = rho
+        criterion = rho if isinstance(rho, DropoutCriterion) else None
+        if criterion is not None and not criterion.applies_to_kl:
+            raise ValueError(
+                f"rho={criterion!r} does not apply to SD-TRPO's per-state KL: give a number, a "
+                "QuantileThreshold or an AdaptiveThreshold with measure='kept_fraction'."
+            )
+        self.rho = None if criterion is not None else rho
         self.max_kl = max_kl
         self.cg_iterations = cg_iterations
         self.cg_damping = cg_damping
         self.line_search_steps = line_search_steps
         self.backtrack_coeff = backtrack_coeff
         self.kl_tolerance = kl_tolerance
-        self._init_sample_dropout(rho, critic_dropout, on_empty)
+        self._init_sample_dropout(self.rho, critic_dropout, on_empty)
         super().__init__(
             actor_network,
             critic_network,
@@ -148,13 +159,26 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             loss_critic_type=loss_critic_type,
             **kwargs,
         )
+        if criterion is not None:
+            self.rho = criterion  # registered as a submodule: its state follows the loss
+
+    def _kl_mask(
+        self, kl: torch.Tensor, valid: torch.Tensor | None, *, adapt: bool
+    ) -> torch.Tensor:
+        """The states kept by ``rho`` (a number: ``KL_i < rho``, or a criterion) from their KL."""
+        if isinstance(self.rho, DropoutCriterion):
+            return self.rho.kl_mask(kl, valid, adapt=adapt)
+        return kl_dropout_mask(kl, self.rho)
 
     def _computed_dropout_mask(
         self, log_weight: torch.Tensor, tensordict: TensorDictBase, valid: torch.Tensor | None
     ) -> torch.Tensor:
-        """In :meth:`forward`: KL to the behaviour policy by the ``(r-1) - log r`` estimator."""
+        """In :meth:`forward`: KL to the behaviour policy by the ``(r-1) - log r`` estimator.
+
+        An adaptive criterion is read, not moved: it moves with the update's own mask.
+        """
         log_ratio = log_weight.detach()
-        return kl_dropout_mask(log_ratio.exp() - 1 - log_ratio, self.rho)
+        return self._kl_mask(log_ratio.exp() - 1 - log_ratio, valid, adapt=False)
 
     def _actor_parameters(self) -> list[torch.Tensor]:
         if self.functional:
@@ -260,7 +284,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             with torch.no_grad():
                 _, _, trial_kl = self._policy_terms(batch, None)
             assign_flat_parameters(params, old_params)
-            keep = kl_dropout_mask(trial_kl, self.rho)
+            keep = self._kl_mask(trial_kl, batch.valid, adapt=True)
         return apply_on_empty(keep, batch.valid, self.on_empty)
 
     def dropout_mask(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -30,20 +30,20 @@ from torchrl_sd.objectives.trpo import SDTRPOLoss
 from torchrl_sd.transforms import SampleDropoutTransform
 
 
-def make_dropout_threshold(dropout: Any) -> float | DropoutCriterion | None:
-    """The ``delta`` of a PPO or ESPO loss from ``algo.dropout``: a number, ``None`` or a criterion.
+def make_dropout_threshold(dropout: Any, fixed: float | None) -> float | DropoutCriterion | None:
+    """The ``delta`` (PPO, ESPO) or ``rho`` (TRPO) of a loss from ``algo.dropout``.
 
-    ``criterion=fixed`` is the paper's threshold ``dropout.delta`` (``None``: no dropout); the
-    others are the criteria of :mod:`torchrl_sd.criteria`, with ``dropout.delta`` as the
-    adaptive criterion's starting threshold.
+    ``criterion=fixed`` is the paper's threshold ``fixed`` (``dropout.delta`` or ``dropout.rho``;
+    ``None``: no dropout); the others are the criteria of :mod:`torchrl_sd.criteria`, with
+    ``fixed`` as the adaptive criterion's starting threshold.
     """
     if dropout.criterion == "quantile":
         return QuantileThreshold(dropout.quantile)
     if dropout.criterion == "variance":
         return VarianceTargetThreshold(dropout.variance_target)
     if dropout.criterion == "adaptive":
-        return AdaptiveThreshold(dropout.delta, target=dropout.adaptive_target)
-    return dropout.delta
+        return AdaptiveThreshold(fixed, target=dropout.adaptive_target)
+    return fixed
 
 
 def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) -> LossModule:
@@ -53,7 +53,7 @@ def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) ->
         return SDTRPOLoss(
             actor,
             critic,
-            rho=dropout.rho,
+            rho=make_dropout_threshold(dropout, dropout.rho),
             max_kl=algo.max_kl,
             cg_iterations=algo.cg_iterations,
             cg_damping=algo.cg_damping,
@@ -65,7 +65,7 @@ def make_loss(algo: Any, actor: ProbabilisticActor, critic: TensorDictModule) ->
             functional=False,
         )
     common = dict(
-        delta=make_dropout_threshold(dropout),
+        delta=make_dropout_threshold(dropout, dropout.delta),
         side=dropout.side,
         critic_dropout=dropout.critic_dropout,
         on_empty=dropout.on_empty,

@@ -26,6 +26,8 @@ from torchrl_sd.training.envs import FAMILIES
 
 LOSS_FAMILIES: tuple[str, ...] = ("ppo", "espo", "trpo")
 CRITERIA: tuple[str, ...] = ("fixed", "quantile", "variance", "adaptive")
+#: Those that read SD-TRPO's per-state KL (the variance target reads the ratios of PPO and ESPO).
+TRPO_CRITERIA: tuple[str, ...] = ("fixed", "quantile", "adaptive")
 DEVICES: tuple[str, ...] = ("cpu", "cuda", "auto")
 LOGGERS: tuple[str, ...] = ("csv", "wandb", "tensorboard")
 COLLECTORS: tuple[str, ...] = ("fast", "torchrl")
@@ -131,6 +133,15 @@ def _validate(cfg: Any) -> None:
     dropout = algo.dropout
     if algo.family == "trpo":
         check_positive("algo.dropout.rho", dropout.rho, allow_none=True)
+        # on the per-state KL: the fixed rho, its quantile form, or rho adapted to a kept share
+        check_choice("algo.dropout.criterion", dropout.criterion, TRPO_CRITERIA)
+        if dropout.criterion == "quantile":
+            check_fraction("algo.dropout.quantile", dropout.quantile)
+        if dropout.criterion == "adaptive":
+            check_positive("algo.dropout.rho", dropout.rho)
+            check_fraction(
+                "algo.dropout.adaptive_target", dropout.adaptive_target, include_one=False
+            )
         check_positive("algo.max_kl", algo.max_kl)
         check_positive("algo.critic_lr", algo.critic_lr)
         check_positive_int("algo.critic_steps", algo.critic_steps)

@@ -85,6 +85,19 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def _check_criterion(dropout: Any, criteria: tuple[str, ...], threshold: str) -> None:
+    """``algo.dropout.criterion`` among ``criteria``, with the settings it reads; ``threshold``
+    (``delta`` or ``rho``) is the adaptive criterion's start, so it must be set."""
+    check_choice("algo.dropout.criterion", dropout.criterion, criteria)
+    if dropout.criterion == "quantile":
+        check_fraction("algo.dropout.quantile", dropout.quantile)
+    if dropout.criterion == "variance":
+        check_positive("algo.dropout.variance_target", dropout.variance_target)
+    if dropout.criterion == "adaptive":
+        check_positive(f"algo.dropout.{threshold}", dropout[threshold])
+        check_fraction("algo.dropout.adaptive_target", dropout.adaptive_target, include_one=False)
+
+
 def validate_config(cfg: Any) -> None:
     """Check a training configuration; raise :class:`ConfigError` at the first bad value.
 
@@ -134,14 +147,7 @@ def _validate(cfg: Any) -> None:
     if algo.family == "trpo":
         check_positive("algo.dropout.rho", dropout.rho, allow_none=True)
         # on the per-state KL: the fixed rho, its quantile form, or rho adapted to a kept share
-        check_choice("algo.dropout.criterion", dropout.criterion, TRPO_CRITERIA)
-        if dropout.criterion == "quantile":
-            check_fraction("algo.dropout.quantile", dropout.quantile)
-        if dropout.criterion == "adaptive":
-            check_positive("algo.dropout.rho", dropout.rho)
-            check_fraction(
-                "algo.dropout.adaptive_target", dropout.adaptive_target, include_one=False
-            )
+        _check_criterion(dropout, TRPO_CRITERIA, "rho")
         check_positive("algo.max_kl", algo.max_kl)
         check_positive("algo.critic_lr", algo.critic_lr)
         check_positive_int("algo.critic_steps", algo.critic_steps)
@@ -149,16 +155,7 @@ def _validate(cfg: Any) -> None:
         check_positive("algo.dropout.delta", dropout.delta, allow_none=True)
         check_positive("algo.lr", algo.lr)
         check_positive("algo.clip_epsilon", algo.clip_epsilon)
-        check_choice("algo.dropout.criterion", dropout.criterion, CRITERIA)
-        if dropout.criterion == "quantile":
-            check_fraction("algo.dropout.quantile", dropout.quantile)
-        if dropout.criterion == "variance":
-            check_positive("algo.dropout.variance_target", dropout.variance_target)
-        if dropout.criterion == "adaptive":
-            check_positive("algo.dropout.delta", dropout.delta)
-            check_fraction(
-                "algo.dropout.adaptive_target", dropout.adaptive_target, include_one=False
-            )
+        _check_criterion(dropout, CRITERIA, "delta")
         check_choice("algo.dropout.side", dropout.side, SIDES)
         check_choice("algo.lr_decay", algo.lr_decay, ("linear", "none"))
     check_positive("algo.early_stop_delta", algo.early_stop_delta, allow_none=True)

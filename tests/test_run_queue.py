@@ -59,3 +59,52 @@ def test_a_queue_runs_archives_and_skips_what_is_done(tmp_path: Path) -> None:
 def test_a_missing_queue_is_refused(tmp_path: Path) -> None:
     result = run_queue(tmp_path / "nope.txt", tmp_path / "runs", tmp_path / "records")
     assert result.returncode == 2 and "nope.txt does not exist" in result.stderr
+
+
+CARRY = ROOT / "scripts" / "carry_runs.sh"
+
+
+def fake_run(path: Path, *, finished: bool, checkpoint: bool = True) -> None:
+    (path / ".hydra").mkdir(parents=True)
+    (path / ".hydra" / "config.yaml").write_text("algo: {name: ppo}\n")
+    (path / "config.yaml").write_text(f"seed: {path.name}\n")
+    (path / "metrics.csv").write_text("iteration,frames\n0,2048\n")
+    (path / "train.log").write_text("a log that need not travel\n")
+    if checkpoint:
+        (path / "checkpoints").mkdir()
+        (path / "checkpoints" / "last.pt").write_bytes(bytes(range(256)))
+    if finished:
+        (path / "summary.json").write_text('{"status": "completed"}')
+
+
+def test_carry_packs_unfinished_runs_and_unpacks_them_as_they_were(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    fake_run(runs / "hopper" / "ppo" / "seed_0", finished=True)
+    fake_run(runs / "hopper" / "ppo" / "seed_1", finished=False)
+    fake_run(runs / "hopper" / "sd_ppo" / "seed_0", finished=False, checkpoint=False)
+    archive = tmp_path / "carry" / "in_progress.tar.gz"
+    packed = subprocess.run(
+        ["bash", str(CARRY), "pack", str(runs), str(archive)], capture_output=True, text=True
+    )
+    assert packed.returncode == 0, packed.stderr
+    assert packed.stdout.splitlines() == ["carry_runs: packed hopper/ppo/seed_1"]
+
+    elsewhere = tmp_path / "new_machine"
+    unpacked = subprocess.run(
+        ["bash", str(CARRY), "unpack", str(archive), str(elsewhere)], capture_output=True, text=True
+    )
+    assert unpacked.returncode == 0, unpacked.stderr
+    assert "unpacked hopper/ppo/seed_1" in unpacked.stdout
+    files = sorted(str(p.relative_to(elsewhere)) for p in elsewhere.rglob("*") if p.is_file())
+    run = "hopper/ppo/seed_1"
+    names = [".hydra/config.yaml", "checkpoints/last.pt", "config.yaml", "metrics.csv"]
+    assert files == [f"{run}/{name}" for name in names]
+    for name in names:
+        assert (elsewhere / run / name).read_bytes() == (runs / run / name).read_bytes()
+
+    (runs / run / "summary.json").write_text("{}")  # now every run is finished or never saved
+    nothing = subprocess.run(
+        ["bash", str(CARRY), "pack", str(runs), str(archive)], capture_output=True, text=True
+    )
+    assert nothing.returncode == 0 and "no unfinished run" in nothing.stdout
+    assert not archive.exists()

@@ -784,3 +784,33 @@ def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
     assert (row["surrogate_variance_ci_low"], row["surrogate_variance_ci_high"]) == pytest.approx(
         (0.1, 0.3)
     )
+
+
+# ------------------------------------------------------- committed reports and their records
+
+DOCS_RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+#: Sweeps whose report is committed beside the run records it was written from.
+COMMITTED_REPORTS = sorted(
+    path.parent
+    for path in DOCS_RESULTS.glob("*/report/results.csv")
+    if (path.parent.parent / "runs").is_dir()
+)
+
+
+@pytest.mark.parametrize("report_dir", COMMITTED_REPORTS, ids=lambda path: path.parent.name)
+def test_a_committed_report_rebuilds_from_its_records(report_dir: Path, tmp_path: Path):
+    """Every number of the committed tables comes from the committed records (default reps)."""
+    from torchrl_sd.report.cells import build_cells
+    from torchrl_sd.report.diagnostics import diagnostics_columns, diagnostics_rows
+    from torchrl_sd.report.formatting import write_csv
+    from torchrl_sd.report.results import RESULTS_COLUMNS, results_rows
+    from torchrl_sd.report.runs import load_runs
+
+    cells = build_cells(load_runs([report_dir.parent / "runs"]))
+    tables = {
+        "results.csv": (RESULTS_COLUMNS, results_rows(cells)),
+        "diagnostics.csv": (diagnostics_columns(), diagnostics_rows(cells)),
+    }
+    for name, (columns, rows) in tables.items():
+        write_csv(tmp_path / name, columns, rows)
+        assert (tmp_path / name).read_text() == (report_dir / name).read_text(), name

@@ -9,6 +9,7 @@ statistics, the log-ratio of dropped samples, and which samples each loss term i
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -411,8 +412,11 @@ class SampleDropoutLossMixin:
         an actor that cannot rebuild its distribution from parameters is run again there.
         """
         actor_input = tensordict.copy()
-        log_weight, _, kl_approx, log_is_weight = super()._log_weight(actor_input, adv_shape)
-        if hasattr(self.actor_network, "build_dist_from_params"):
+        reusable = hasattr(self.actor_network, "build_dist_from_params")
+        # a pass the parent cannot reuse needs no graph
+        with contextlib.nullcontext() if reusable else torch.no_grad():
+            log_weight, _, kl_approx, log_is_weight = super()._log_weight(actor_input, adv_shape)
+        if reusable:
             actor_pass = {
                 "input": actor_input,
                 "log_weight": log_weight,

@@ -8,9 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+from hydra import compose, initialize_config_dir
 from recipe_helpers import TIMEOUT_S, tiny
 
 from torchrl_sd.report.runs import load_run
+from torchrl_sd.training.validation import validate_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "run_queue.sh"
@@ -108,3 +111,28 @@ def test_carry_packs_unfinished_runs_and_unpacks_them_as_they_were(tmp_path: Pat
     )
     assert nothing.returncode == 0 and "no unfinished run" in nothing.stdout
     assert not archive.exists()
+
+
+QUEUES = sorted((ROOT / "docs" / "results").glob("*/queue*.txt"))
+
+
+def queue_lines(queue: Path) -> list[list[str]]:
+    lines = (line.split() for line in queue.read_text().splitlines())
+    return [words for words in lines if words and not words[0].startswith("#")]
+
+
+@pytest.mark.parametrize("queue", QUEUES, ids=lambda path: f"{path.parent.name}/{path.name}")
+def test_every_line_of_a_committed_queue_is_a_valid_run(queue: Path) -> None:
+    # a typo in a queue line would otherwise surface hours into a sweep, when its turn comes
+    runs = queue_lines(queue)
+    assert runs, f"{queue} has no runs"
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
+        for seed, env, algo, *overrides in runs:
+            cfg = compose(
+                "config", overrides=[f"seed={seed}", f"env={env}", f"algo={algo}", *overrides]
+            )
+            validate_config(cfg)
+            assert cfg.algo.name == algo
+    keys = [tuple(words[:3]) for words in runs]
+    repeated = {key for key in keys if keys.count(key) > 1}
+    assert not repeated, f"{queue}: run directories shared by two lines: {sorted(repeated)}"

@@ -814,3 +814,23 @@ def test_a_committed_report_rebuilds_from_its_records(report_dir: Path, tmp_path
     for name, (columns, rows) in tables.items():
         write_csv(tmp_path / name, columns, rows)
         assert (tmp_path / name).read_text() == (report_dir / name).read_text(), name
+
+
+def test_the_criteria_iqm_on_the_results_page_is_what_its_code_prints(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+):
+    """The results page's criteria IQMs are what its own code block prints from the records."""
+    root = DOCS_RESULTS.parents[1]
+    page = (root / "docs" / "results.md").read_text()
+    blocks = page.split("```python\n")[1:]
+    code = next(block.split("```")[0] for block in blocks if "aggregate_interval" in block)
+    monkeypatch.chdir(root)
+    exec(compile(code, "results.md", "exec"), {})
+    printed = capsys.readouterr().out.splitlines()
+    assert len(printed) == 4, printed
+    paragraph = " ".join(
+        page[page.index("The IQM of the min-max normalised final returns") :][:400].split()
+    )
+    for line in printed:
+        estimate, low, high = (float(x) for x in line.split(" (")[1].rstrip(")").split(", "))
+        assert f"{estimate:.2f} [{low:.2f}, {high:.2f}]" in paragraph, line

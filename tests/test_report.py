@@ -816,21 +816,25 @@ def test_a_committed_report_rebuilds_from_its_records(report_dir: Path, tmp_path
         assert (tmp_path / name).read_text() == (report_dir / name).read_text(), name
 
 
-def test_the_criteria_iqm_on_the_results_page_is_what_its_code_prints(
-    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
-):
-    """The results page's criteria IQMs are what its own code block prints from the records."""
-    root = DOCS_RESULTS.parents[1]
-    page = (root / "docs" / "results.md").read_text()
-    blocks = page.split("```python\n")[1:]
-    code = next(block.split("```")[0] for block in blocks if "aggregate_interval" in block)
-    monkeypatch.chdir(root)
-    exec(compile(code, "results.md", "exec"), {})
-    printed = capsys.readouterr().out.splitlines()
-    assert len(printed) == 4, printed
-    paragraph = " ".join(
-        page[page.index("The IQM of the min-max normalised final returns") :][:400].split()
+def test_the_criteria_iqm_on_the_results_page_is_what_the_report_computes_from_the_records():
+    """The page's criteria IQMs are the report's, over those four algorithms' records alone."""
+    from torchrl_sd.report.aggregates import normalised_groups
+    from torchrl_sd.report.cells import build_cells
+    from torchrl_sd.report.runs import load_runs
+
+    algos = ["ppo", "sd_ppo", "sd_ppo_quantile", "sd_ppo_variance"]
+    runs_dir = DOCS_RESULTS / "main1m" / "runs"
+    cells = build_cells(
+        load_runs([runs_dir / env / algo for env in ("halfcheetah", "walker2d") for algo in algos])
     )
-    for line in printed:
-        estimate, low, high = (float(x) for x in line.split(" (")[1].rstrip(")").split(", "))
-        assert f"{estimate:.2f} [{low:.2f}, {high:.2f}]" in paragraph, line
+    (group,) = [g for g in normalised_groups(cells)[0] if g.name == "mujoco"]
+    page = (DOCS_RESULTS.parent / "results.md").read_text()
+    start = page.index("The IQM of the min-max normalised final returns, both tasks, 10 runs each")
+    paragraph = " ".join(page[start : start + 400].split())
+    assert sorted(group.scores) == sorted(algos)
+    for algo in algos:
+        assert sum(len(v) for v in group.scores[algo].values()) == 10, algo
+        estimate, low, high = stats.aggregate_interval(
+            group.scores[algo], "iqm", name=f"mujoco/iqm/{algo}"
+        )
+        assert f"{estimate:.3f} [{low:.3f}, {high:.3f}]" in paragraph, algo

@@ -653,6 +653,44 @@ def test_after_step_diagnostics_by_hand(tmp_path: Path):
     assert "ratio_deviation_after" in (out / "diagnostics.md").read_text()
 
 
+def test_dropout_over_training_by_hand(tmp_path: Path):
+    """Each run cut into parts of its frames: kept fractions and ratio extremes per part."""
+    metrics = "iteration,frames,train_return,kept_fraction,ratio_max,ratio_min,"
+    metrics += "ratio_max_after,ratio_min_after\n0,2048,1.0,1.0,1.1,0.9,1.2,0.8\n"
+    metrics += "1,4096,1.0,0.5,1.5,0.7,1.6,0.65\n2,6144,1.0,1.0,1.2,0.8,1.3,0.75\n"
+    metrics += "3,8192,1.0,0.9,1.3,0.6,,\n"
+    write_run(tmp_path / "runs" / "a", "dog-run", "sd_ppo", 3, 1.0, metrics=metrics)
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "10"]) == 0
+    rows = read_csv(out / "dropout_over_training.csv")
+    assert [(r["part"], r["frames_from"], r["frames_to"]) for r in rows[:3]] == [
+        ("1", "0", "819"),
+        ("2", "819", "1638"),
+        ("3", "1638", "2458"),
+    ]
+    by_part = {int(r["part"]): r for r in rows}
+    # 10 parts of 8,192 frames: the iterations ending at 2,048, 4,096, 6,144, 8,192 fall in
+    # parts 3, 5, 8 and 10 (the part p holds frames in ((p - 1) * 819.2, p * 819.2])
+    assert [int(by_part[p]["iterations"]) for p in range(1, 11)] == [0, 0, 1, 0, 1, 0, 0, 1, 0, 1]
+    assert float(by_part[5]["kept_fraction_mean"]) == 0.5
+    assert int(by_part[5]["iterations_dropping"]) == 1
+    assert int(by_part[3]["iterations_dropping"]) == 0
+    assert float(by_part[10]["ratio_min_min"]) == pytest.approx(0.6)
+    assert by_part[10]["ratio_max_after_max"] == ""  # not logged in that iteration
+    assert by_part[1]["kept_fraction_mean"] == ""  # no iteration
+    assert all(r["seed"] == "3" and r["algo"] == "sd_ppo" for r in rows)
+    text = (out / "diagnostics.md").read_text()
+    assert "| sd_ppo | 1 | 3,277-4,096 | 0.5 | 0.5 | 1 of 1 | [0.7, 1.5] | [0.65, 1.6] |" in text
+
+
+def test_dropout_over_training_pools_parts_of_whole_runs():
+    from torchrl_sd.report.diagnostics import training_part
+
+    frames = np.arange(1, 11) * 100.0
+    assert training_part(frames, 1000.0, 5).tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
+    assert training_part(frames, 1000.0, 1).tolist() == [0] * 10
+
+
 def test_run_diagnostic_skips_non_finite(tmp_path: Path):
     from torchrl_sd.report.diagnostics import run_diagnostic
 
@@ -801,7 +839,12 @@ COMMITTED_REPORTS = sorted(
 def test_a_committed_report_rebuilds_from_its_records(report_dir: Path, tmp_path: Path):
     """Every number of the committed tables comes from the committed records (default reps)."""
     from torchrl_sd.report.cells import build_cells
-    from torchrl_sd.report.diagnostics import diagnostics_columns, diagnostics_rows
+    from torchrl_sd.report.diagnostics import (
+        OVER_TRAINING_COLUMNS,
+        diagnostics_columns,
+        diagnostics_rows,
+        dropout_over_training_rows,
+    )
     from torchrl_sd.report.formatting import write_csv
     from torchrl_sd.report.results import RESULTS_COLUMNS, results_rows
     from torchrl_sd.report.runs import load_runs
@@ -810,6 +853,7 @@ def test_a_committed_report_rebuilds_from_its_records(report_dir: Path, tmp_path
     tables = {
         "results.csv": (RESULTS_COLUMNS, results_rows(cells)),
         "diagnostics.csv": (diagnostics_columns(), diagnostics_rows(cells)),
+        "dropout_over_training.csv": (OVER_TRAINING_COLUMNS, dropout_over_training_rows(cells)),
     }
     for name, (columns, rows) in tables.items():
         write_csv(tmp_path / name, columns, rows)

@@ -162,8 +162,14 @@ def write_report(
     write_table("results.csv", results.RESULTS_COLUMNS, results.results_rows(cells))
     write_table("runs.csv", results.RUNS_COLUMNS, results.runs_rows(runs, include_unfinished))
     diagnostic_rows = diagnostics.diagnostics_rows(cells)
-    write("diagnostics.md", diagnostics.render_diagnostics(diagnostic_rows, reps))
+    over_training = diagnostics.dropout_over_training_rows(cells)
+    write(
+        "diagnostics.md",
+        diagnostics.render_diagnostics(diagnostic_rows, reps)
+        + (diagnostics.render_over_training(over_training) if over_training else ""),
+    )
     write_table("diagnostics.csv", diagnostics.diagnostics_columns(), diagnostic_rows)
+    write_table("dropout_over_training.csv", diagnostics.OVER_TRAINING_COLUMNS, over_training)
     aggregate, notes = aggregates.aggregate_rows(cells, reps=reps, seed=seed, versus=versus)
     write("aggregates.md", aggregates.render_aggregates(aggregate, notes, reps, seed))
     write_table("aggregates.csv", aggregates.AGGREGATE_COLUMNS, aggregate)

@@ -4,6 +4,9 @@ The diagnostics are those of sample dropout: the variance of the surrogate objec
 samples, the range and the mean bias of the probability ratios, the kept fraction and ESPO's
 early-stop step, and, for runs with ``diagnostics.after_step=true``, the ratio deviation and range
 after each step (``metrics.csv`` columns; see ``docs/theory.md``).
+
+The table of dropout over training cuts each run into equal parts of its frames and says, part by
+part, how much the mask kept and how far the ratios went: whether the mask acts, and when.
 """
 
 from __future__ import annotations
@@ -33,6 +36,25 @@ DIAGNOSTIC_SUMMARIES: tuple[str, ...] = (
 )
 #: The statistics of each summary over the runs of a cell, as ``<name>_<statistic>`` columns.
 SUMMARY_STATISTICS: tuple[str, ...] = ("mean", "std", "ci_low", "ci_high")
+#: The table of dropout over training cuts each run into this many equal parts of its frames.
+TRAINING_PARTS = 10
+#: The columns of ``dropout_over_training.csv``: one row per counted run and part.
+OVER_TRAINING_COLUMNS: tuple[str, ...] = (
+    "env",
+    "algo",
+    "seed",
+    "part",
+    "frames_from",
+    "frames_to",
+    "iterations",
+    "kept_fraction_mean",
+    "kept_fraction_min",
+    "iterations_dropping",
+    "ratio_max_max",
+    "ratio_min_min",
+    "ratio_max_after_max",
+    "ratio_min_after_min",
+)
 
 
 def run_diagnostic(run: Run, name: str) -> float | None:
@@ -65,6 +87,116 @@ def diagnostics_rows(cells: Cells) -> list[dict[str, Any]]:
                 )
             rows.append(row)
     return rows
+
+
+def training_part(frames: np.ndarray, final_frames: float, parts: int) -> np.ndarray:
+    """The part (0 to ``parts - 1``) of a run each iteration falls in, by its frames.
+
+    Part ``p`` holds the iterations that end in ``(p, p + 1] * final_frames / parts``.
+
+    Examples:
+        >>> training_part(np.array([100.0, 500.0, 501.0, 1000.0]), 1000.0, 2).tolist()
+        [0, 0, 1, 1]
+    """
+    part = np.ceil(frames * parts / final_frames).astype(int) - 1
+    return np.clip(part, 0, parts - 1)
+
+
+def _extreme(values: np.ndarray, reduce: Any) -> float | None:
+    finite = values[np.isfinite(values)]
+    return float(reduce(finite)) if finite.size else None
+
+
+def dropout_over_training_rows(cells: Cells, parts: int = TRAINING_PARTS) -> list[dict[str, Any]]:
+    """Rows of ``dropout_over_training.csv`` (:data:`OVER_TRAINING_COLUMNS`).
+
+    Per counted run that logs a kept fraction, per part of its frames: the mean and the least of
+    its iterations' kept fractions, how many iterations dropped a sample (kept fraction below 1),
+    and the largest ``ratio_max`` and least ``ratio_min`` of its iterations, at the loss and (with
+    ``diagnostics.after_step=true``) after the step. An iteration's value of each column is
+    already the mean over its optimizer steps.
+    """
+    rows = []
+    for env in cells.envs:
+        for label in cells.labels:
+            cell = cells.get(env, label)
+            for run in sorted(cell.counted if cell else [], key=lambda r: r.seed or 0):
+                kept = run.column("kept_fraction")
+                frames = run.column("frames")
+                if not np.isfinite(kept).any():
+                    continue
+                final = float(np.nanmax(frames))
+                part_of = training_part(frames, final, parts)
+                for part in range(parts):
+                    index = part_of == part
+                    row: dict[str, Any] = {
+                        "env": env,
+                        "algo": label,
+                        "seed": run.seed,
+                        "part": part + 1,
+                        "frames_from": round(part * final / parts),
+                        "frames_to": round((part + 1) * final / parts),
+                        "iterations": int(index.sum()),
+                        "kept_fraction_mean": _extreme(kept[index], np.mean),
+                        "kept_fraction_min": _extreme(kept[index], np.min),
+                        "iterations_dropping": int((kept[index] < 1.0).sum()),
+                    }
+                    for name in ("ratio_max", "ratio_max_after"):
+                        row[f"{name}_max"] = _extreme(run.column(name)[index], np.max)
+                    for name in ("ratio_min", "ratio_min_after"):
+                        row[f"{name}_min"] = _extreme(run.column(name)[index], np.min)
+                    rows.append(row)
+    return rows
+
+
+def _fraction_text(value: float | None) -> str:
+    if value is None:
+        return ""
+    return "1" if value == 1.0 else f"1 - {1.0 - value:.2g}" if value > 0.99 else f"{value:.4g}"
+
+
+def _range_text(lows: list[float | None], highs: list[float | None]) -> str:
+    low = min((v for v in lows if v is not None), default=None)
+    high = max((v for v in highs if v is not None), default=None)
+    if low is None and high is None:
+        return ""
+    return "[" + ", ".join("" if v is None else f"{v:.3g}" for v in (low, high)) + "]"
+
+
+def render_over_training(rows: list[dict[str, Any]]) -> str:
+    """The section of ``diagnostics.md`` on dropout over training: runs of a cell pooled."""
+    lines = ["", "# Sample dropout over training", "", prose.OVER_TRAINING_DEFINITION]
+    cells = dict.fromkeys((row["env"], row["algo"]) for row in rows)
+    for env in dict.fromkeys(env for env, _ in cells):
+        table = []
+        for algo in (a for e, a in cells if e == env):
+            for part in dict.fromkeys(row["part"] for row in rows):
+                of = [r for r in rows if (r["env"], r["algo"], r["part"]) == (env, algo, part)]
+                kept = [r["kept_fraction_mean"] for r in of if r["kept_fraction_mean"] is not None]
+                dropping = sum(r["iterations_dropping"] for r in of)
+                ranges = [
+                    _range_text(
+                        [r[f"ratio_min{suffix}_min"] for r in of],
+                        [r[f"ratio_max{suffix}_max"] for r in of],
+                    )
+                    for suffix in ("", "_after")
+                ]
+                least = [v for r in of if (v := r["kept_fraction_min"]) is not None]
+                table.append(
+                    [
+                        algo,
+                        str(len(of)),
+                        f"{of[0]['frames_from']:,}-{of[0]['frames_to']:,}",
+                        _fraction_text(float(np.mean(kept)) if kept else None),
+                        _fraction_text(min(least) if least else None),
+                        f"{dropping} of {sum(r['iterations'] for r in of)}",
+                        *ranges,
+                    ]
+                )
+        header = ["algo", "n", "frames", "kept", "least kept", "iterations dropping"]
+        header += ["ratio range", "ratio range after the step"]
+        lines += ["", f"## {env}", "", markdown_table(header, table)]
+    return "\n".join(lines) + "\n"
 
 
 def diagnostics_columns() -> tuple[str, ...]:

@@ -50,6 +50,17 @@ DIAGNOSTICS_DEFINITION = (
     "the `*_std` columns of `diagnostics.csv`."
 )
 
+OVER_TRAINING_DEFINITION = (
+    "Each run cut into ten equal parts of its frames (`dropout_over_training.csv`, one row per "
+    "run and part). `kept`: the mean over the runs and iterations of the part of each "
+    "iteration's kept fraction (itself the mean over the iteration's optimizer steps); `least "
+    "kept`: the least of them; `iterations dropping`: the iterations whose kept fraction is below "
+    "1, of all the part's iterations; `ratio range`: the least `ratio_min` and the largest "
+    "`ratio_max` of the part's iterations (each the mean over the iteration's steps of a "
+    "minibatch's extreme ratio), at the loss and, for runs with `diagnostics.after_step=true`, "
+    "after the step."
+)
+
 AGGREGATES_NORMALISATION = (
     "Scores are the final returns of the runs (see `results.md`), normalised per task so that "
     "tasks can be pooled: Atari games are **human-normalised**, `(score - random) / (human - "

@@ -5,7 +5,8 @@
 #   scripts/run_queue.sh QUEUE CHECKOUT RUNS RECORDS [JOBS]
 #
 # QUEUE: a file of lines "SEED ENV ALGO [OVERRIDE...]" (Hydra overrides of recipes/train.py), run
-# in order. CHECKOUT: the git checkout whose recipes/train.py and torchrl_sd run (a fixed commit,
+# in order. A line whose ALGO is single_file_ppo runs benchmarks/single_file_ppo.py instead, with
+# the line's further words as its arguments (plus --seed, --threads 1 and --run-dir). CHECKOUT: the git checkout whose recipes/train.py and torchrl_sd run (a fixed commit,
 # so that the whole sweep runs one code). RUNS: where the run directories go
 # (RUNS/ENV/ALGO/seed_SEED). RECORDS: where each finished run's record is written
 # (RECORDS/ENV/ALGO/seed_SEED.run.json.gz, by `recipes/report.py archive`). JOBS: runs at a time
@@ -19,7 +20,7 @@
 set -euo pipefail
 
 if [ $# -lt 4 ]; then
-    sed -n '2,18p' "$0" >&2
+    sed -n '2,20p' "$0" >&2
     exit 2
 fi
 queue=$(realpath "$1")
@@ -42,11 +43,14 @@ run_one() {
     [ -f "$records/$env/$algo/seed_$seed.run.json.gz" ] && return 0
     local start rc=0
     start=$(date +%s)
+    local command=(recipes/train.py "seed=$seed" "env=$env" "algo=$algo" progress=false
+        "hydra.run.dir=$dir" "$@")
+    if [ "$algo" = single_file_ppo ]; then
+        command=(benchmarks/single_file_ppo.py "$@" --seed "$seed" --threads 1 --run-dir "$dir")
+    fi
     (
         cd "$checkout"
-        OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTHONPATH="$checkout" nice -n 19 \
-            python recipes/train.py "seed=$seed" "env=$env" "algo=$algo" progress=false \
-            "hydra.run.dir=$dir" "$@"
+        OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTHONPATH="$checkout" nice -n 19 python "${command[@]}"
     ) >"$runs/logs/${env}_${algo}_$seed.log" 2>&1 || rc=$?
     echo "$(date -Is) rc=$rc $env $algo seed=$seed wall=$(($(date +%s) - start))s" >>"$runs/done.txt"
     if [ -f "$dir/summary.json" ]; then

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import subprocess
@@ -17,6 +18,13 @@ from torchrl_sd.training.validation import validate_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "run_queue.sh"
+#: The ALGO of a queue line that runs benchmarks/single_file_ppo.py.
+SINGLE_FILE = "single_file_ppo"
+_spec = importlib.util.spec_from_file_location(
+    SINGLE_FILE, ROOT / "benchmarks" / "single_file_ppo.py"
+)
+single_file_ppo = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(single_file_ppo)
 
 
 def run_queue(queue: Path, runs: Path, records: Path) -> subprocess.CompletedProcess[str]:
@@ -57,6 +65,24 @@ def test_a_queue_runs_archives_and_skips_what_is_done(tmp_path: Path) -> None:
     assert run_queue(queue, runs, records).returncode == 0
     assert (runs / "done.txt").read_text().splitlines() == done
     assert not (runs / "hopper" / "ppo" / "seed_1").exists()
+
+
+def test_a_single_file_ppo_line_runs_the_single_file_baseline(tmp_path: Path) -> None:
+    queue = tmp_path / "queue.txt"
+    arguments = "--env-id InvertedPendulum-v5 --num-steps 64 --minibatch-size 32 --epochs 1"
+    queue.write_text(f"3 inverted_pendulum single_file_ppo {arguments} --total-frames 768\n")
+    runs, records = tmp_path / "runs", tmp_path / "records"
+    result = run_queue(queue, runs, records)
+    assert result.returncode == 0, result.stderr
+    record = records / "inverted_pendulum" / "single_file_ppo" / "seed_3.run.json.gz"
+    run = load_run(record)
+    assert (run.status, run.algo, run.env, run.seed) == (
+        "completed",
+        "single_file_ppo",
+        "InvertedPendulum-v5",
+        3,
+    )
+    assert run.metrics["frames"][-1] == 768
 
 
 def test_a_missing_queue_is_refused(tmp_path: Path) -> None:
@@ -128,6 +154,10 @@ def test_every_line_of_a_committed_queue_is_a_valid_run(queue: Path) -> None:
     assert runs, f"{queue} has no runs"
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
         for seed, env, algo, *overrides in runs:
+            if algo == SINGLE_FILE:
+                args = single_file_ppo.parse_args([*overrides, "--seed", seed])
+                assert args.env_id == compose("config", overrides=[f"env={env}"]).env.name
+                continue
             cfg = compose(
                 "config", overrides=[f"seed={seed}", f"env={env}", f"algo={algo}", *overrides]
             )

@@ -6,8 +6,9 @@
 #
 # QUEUE: a file of lines "SEED ENV ALGO [OVERRIDE...]" (Hydra overrides of recipes/train.py), run
 # in order. A line whose ALGO is single_file_ppo runs benchmarks/single_file_ppo.py instead, with
-# the line's further words as its arguments (plus --seed, --threads 1 and --run-dir). CHECKOUT: the git checkout whose recipes/train.py and torchrl_sd run (a fixed commit,
-# so that the whole sweep runs one code). RUNS: where the run directories go
+# the line's further words as its arguments (plus --seed, --threads 1 and --run-dir). CHECKOUT:
+# the git checkout whose recipes/train.py and torchrl_sd run (a fixed commit, so that the whole
+# sweep runs one code). RUNS: where the run directories go
 # (RUNS/ENV/ALGO/seed_SEED). RECORDS: where each finished run's record is written
 # (RECORDS/ENV/ALGO/seed_SEED.run.json.gz, by `recipes/report.py archive`). JOBS: runs at a time
 # (default 2), each with one torch thread, at the lowest CPU priority.

@@ -52,9 +52,9 @@ DIAGNOSTICS_DEFINITION = (
 
 OVER_TRAINING_DEFINITION = (
     "Each run cut into ten equal parts of its frames (`dropout_over_training.csv`, one row per "
-    "run and part). `kept`: the mean over the runs and iterations of the part of each "
-    "iteration's kept fraction (itself the mean over the iteration's optimizer steps); `least "
-    "kept`: the least of them; `iterations dropping`: the iterations whose kept fraction is below "
+    "run and part). `kept`: the mean over the runs of each run's mean over the part's "
+    "iterations of the iteration's kept fraction (itself the mean over the iteration's optimizer "
+    "steps); `least kept`: the least iteration's kept fraction; `iterations dropping`: the iterations whose kept fraction is below "
     "1, of all the part's iterations; `ratio range`: the least `ratio_min` and the largest "
     "`ratio_max` of the part's iterations (each the mean over the iteration's steps of a "
     "minibatch's extreme ratio), at the loss and, for runs with `diagnostics.after_step=true`, "

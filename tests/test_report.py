@@ -395,6 +395,30 @@ def test_versus_adds_a_probability_of_improvement_by_hand(tmp_path: Path, capsys
     assert "expected two labels as X:Y, got 'sd_ppo'" in capsys.readouterr().err
 
 
+def test_probability_of_improvement_on_each_task_alone_by_hand(tmp_path: Path):
+    finals = {
+        ("HalfCheetah-v5", "ppo"): [1.0, 3.0],
+        ("HalfCheetah-v5", "sd_ppo"): [2.0, 2.0],
+        ("Pendulum-v1", "ppo"): [5.0],
+        ("Pendulum-v1", "sd_ppo"): [4.0, 7.0, 6.0],
+    }
+    for (env, algo), values in finals.items():
+        for seed, final in enumerate(values):
+            write_run(tmp_path / "runs" / f"{env}_{algo}_{seed}", env, algo, seed, final)
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "50"]) == 0
+    poi = {
+        r["group"]: (float(r["estimate"]), int(r["n_tasks"]), int(r["n_runs"]))
+        for r in read_csv(out / "aggregates.csv")
+        if r["metric"] == "probability_of_improvement"
+    }
+    # HalfCheetah: 2 > 1, 2 < 3, twice: 2 of 4; Pendulum: 4 < 5, 7 > 5, 6 > 5: 2 of 3
+    assert poi["HalfCheetah-v5"] == (0.5, 1, 4)
+    assert poi["Pendulum-v1"] == (pytest.approx(2 / 3), 1, 4)
+    assert poi["mujoco"] == (pytest.approx((0.5 + 2 / 3) / 2), 2, 8)
+    assert "### Pendulum-v1: probability of improvement" in (out / "aggregates.md").read_text()
+
+
 def test_rliable_probability_of_improvement_agrees_with_the_former_one():
     estimate, low, high, _ = stats.probability_of_improvement(FIXED_X, FIXED_Y, reps=1000)
     assert estimate == pytest.approx(HAND_WRITTEN_POI[0], abs=1e-12)

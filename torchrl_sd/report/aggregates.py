@@ -119,7 +119,8 @@ def aggregate_rows(
     per-game mean human-normalised score; per SD-variant/baseline pair the probability of
     improvement over the common tasks (raw final returns: it does not depend on the normalisation),
     and the same for each further ``(label, other label)`` pair of ``versus`` (a criterion against
-    the fixed threshold, say).
+    the fixed threshold, say); where there is more than one task, the same again on each task
+    alone (group: the task).
     """
     groups, notes = normalised_groups(cells)
     compared = cells.ordered_pairs()
@@ -158,6 +159,8 @@ def aggregate_rows(
     poi_groups = [(f, cells.envs_in(f)) for f in families]
     if len(families) > 1:
         poi_groups.append(("all", cells.envs))
+    if len(cells.envs) > 1:
+        poi_groups += [(env, [env]) for env in cells.envs]
     for name, envs in poi_groups:
         raw = counted_by_task(cells, envs)
         for variant, baseline in compared:

@@ -80,7 +80,8 @@ AGGREGATES_POI = (
     "run of Y) in which X's final return is higher, ties counted half; averaged over the tasks "
     "that both algorithms ran (rliable's `probability_of_improvement`). It does not depend on the "
     "normalisation. Above 0.5 with the lower end of its interval above 0.5: X is better than Y "
-    "with confidence."
+    "with confidence. Where the report has more than one task, each task alone follows, under "
+    "its own name."
 )
 AGGREGATES_INTERVALS = (
     "- Intervals: 95% percentile intervals of rliable's stratified bootstrap ({reps} replicates, "

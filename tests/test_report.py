@@ -906,3 +906,26 @@ def test_the_criteria_iqm_on_the_results_page_is_what_the_report_computes_from_t
             group.scores[algo], "iqm", name=f"mujoco/iqm/{algo}"
         )
         assert f"{estimate:.3f} [{low:.3f}, {high:.3f}]" in paragraph, algo
+
+
+def test_the_per_task_probabilities_on_the_results_page_are_the_committed_reports():
+    """Each per-task P(X > Y) of the criteria table is the 1M report's, rebuilt from the records."""
+    page = (DOCS_RESULTS.parent / "results.md").read_text()
+    rows = read_csv(DOCS_RESULTS / "main1m" / "report" / "aggregates.csv")
+    criteria = {"sd_ppo", "sd_ppo_quantile", "sd_ppo_variance"}
+    checked = 0
+    for row in rows:
+        if row["metric"] != "probability_of_improvement" or row["algo"] not in criteria:
+            continue
+        if row["group"] not in ("HalfCheetah-v5", "Walker2d-v5"):
+            continue
+        low, high = float(row["ci_low"]), float(row["ci_high"])
+        interval = f"{float(row['estimate']):.2f} [{low:.2f}, {high:.2f}]"
+        line = next(
+            line
+            for line in page.splitlines()
+            if line.startswith(f"| {row['group']} | {row['algo']} vs {row['baseline']} |")
+        )
+        assert interval in line, (line, interval)
+        checked += 1
+    assert checked == 10

@@ -851,16 +851,41 @@ def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
 # ------------------------------------------------------- committed reports and their records
 
 DOCS_RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
-#: Sweeps whose report is committed beside the run records it was written from.
-COMMITTED_REPORTS = sorted(
-    path.parent
-    for path in DOCS_RESULTS.glob("*/report/results.csv")
-    if (path.parent.parent / "runs").is_dir()
-)
+ESPO_MB_RECORDS = [
+    f"main1m/runs/{env}/{algo}"
+    for env in ("halfcheetah", "walker2d")
+    for algo in ("espo_mb", "sd_espo_mb")
+]
+#: Every committed report written from run records: its directory -> the records it was written
+#: from and its --group-by keys (the command is in the README beside it).
+REPORTS_FROM_RECORDS: dict[str, tuple[list[str], tuple[str, ...]]] = {
+    "main1m/report": (["main1m/runs"], ()),
+    "main10m/report": (["main10m/runs"], ()),
+    "main1m/controls/report_espo_mb": (
+        [
+            *ESPO_MB_RECORDS,
+            "main1m/controls/runs/halfcheetah/espo_mb",
+            "main1m/controls/runs/walker2d/espo_mb",
+        ],
+        ("algo.early_stop_delta",),
+    ),
+}
 
 
-@pytest.mark.parametrize("report_dir", COMMITTED_REPORTS, ids=lambda path: path.parent.name)
-def test_a_committed_report_rebuilds_from_its_records(report_dir: Path, tmp_path: Path):
+def test_every_report_written_from_records_is_rebuilt_below():
+    """Every committed report*/ directory is rebuilt below.
+
+    The reports of the 300k-frame sweeps, which predate run records, lie elsewhere.
+    """
+    committed = {
+        str(path.parent.relative_to(DOCS_RESULTS))
+        for path in DOCS_RESULTS.glob("**/report*/results.csv")
+    }
+    assert committed == set(REPORTS_FROM_RECORDS)
+
+
+@pytest.mark.parametrize("report_dir", sorted(REPORTS_FROM_RECORDS))
+def test_a_committed_report_rebuilds_from_its_records(report_dir: str, tmp_path: Path):
     """Every number of the committed tables comes from the committed records (default reps)."""
     from torchrl_sd.report.cells import build_cells
     from torchrl_sd.report.diagnostics import (
@@ -873,7 +898,8 @@ def test_a_committed_report_rebuilds_from_its_records(report_dir: Path, tmp_path
     from torchrl_sd.report.results import RESULTS_COLUMNS, results_rows
     from torchrl_sd.report.runs import load_runs
 
-    cells = build_cells(load_runs([report_dir.parent / "runs"]))
+    inputs, group_by = REPORTS_FROM_RECORDS[report_dir]
+    cells = build_cells(load_runs([DOCS_RESULTS / path for path in inputs], group_by))
     tables = {
         "results.csv": (RESULTS_COLUMNS, results_rows(cells)),
         "diagnostics.csv": (diagnostics_columns(), diagnostics_rows(cells)),
@@ -881,7 +907,8 @@ def test_a_committed_report_rebuilds_from_its_records(report_dir: Path, tmp_path
     }
     for name, (columns, rows) in tables.items():
         write_csv(tmp_path / name, columns, rows)
-        assert (tmp_path / name).read_text() == (report_dir / name).read_text(), name
+        expected = (DOCS_RESULTS / report_dir / name).read_text()
+        assert (tmp_path / name).read_text() == expected, name
 
 
 def test_the_criteria_iqm_on_the_results_page_is_what_the_report_computes_from_the_records():

@@ -283,6 +283,10 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
     return True
 
 
+def _runs_and_tasks(runs: int, tasks: int) -> str:
+    return f"{runs} run{'s' * (runs != 1)}, {tasks} task{'s' * (tasks != 1)}"
+
+
 def plot_aggregates(rows: list[dict[str, Any]], group: str, path: Path) -> bool:
     """IQM intervals per algorithm and probability-of-improvement intervals per pair."""
     iqm = [r for r in rows if r["group"] == group and r["metric"] == "iqm"]
@@ -290,15 +294,20 @@ def plot_aggregates(rows: list[dict[str, Any]], group: str, path: Path) -> bool:
     panels = [p for p in (("IQM (normalised)", iqm), ("P(X > Y)", poi)) if p[1]]
     if not panels:
         return False
-    height = 1.0 + 0.4 * max(len(p[1]) for p in panels)
-    fig = _figure(5.0 * len(panels), height, layout="constrained")  # fits the tick labels
-    axes = fig.subplots(1, len(panels), squeeze=False)[0]
-    for ax, (title, panel_rows) in zip(axes, panels, strict=True):
-        names = [
+    names_of = [
+        [
             (r["algo"] if r["metric"] == "iqm" else f"{r['algo']} > {r['baseline']}")
-            + f" ({r['n_runs']} runs, {r['n_tasks']} tasks)"
+            + f" ({_runs_and_tasks(int(r['n_runs']), int(r['n_tasks']))})"
             for r in panel_rows
         ]
+        for _, panel_rows in panels
+    ]
+    # one panel under the other, as wide as the longest tick label needs (8 pt: ~0.07 in a letter)
+    longest = max(len(name) for names in names_of for name in names)
+    heights = [1.0 + 0.4 * len(panel_rows) for _, panel_rows in panels]
+    fig = _figure(max(6.0, 3.5 + 0.07 * longest), sum(heights), layout="constrained")
+    axes = fig.subplots(len(panels), 1, squeeze=False, height_ratios=heights)[:, 0]
+    for ax, (title, panel_rows), names in zip(axes, panels, names_of, strict=True):
         y = np.arange(len(panel_rows))
         estimate = np.array([r["estimate"] for r in panel_rows])
         low = np.array([r["ci_low"] for r in panel_rows])
@@ -324,7 +333,7 @@ def plot_profiles(profiles: list[Profile], group: str, path: Path) -> bool:
     ax = fig.subplots()
     for profile in drawn:
         color = colors[profile.label]
-        name = f"{profile.label} ({profile.n_runs} runs, {profile.n_tasks} tasks)"
+        name = f"{profile.label} ({_runs_and_tasks(profile.n_runs, profile.n_tasks)})"
         ax.step(profile.thresholds, profile.fraction, where="post", color=color, label=name)
         ax.fill_between(
             profile.thresholds,

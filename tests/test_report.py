@@ -956,3 +956,27 @@ def test_the_per_task_probabilities_on_the_results_page_are_the_committed_report
         assert interval in line, (line, interval)
         checked += 1
     assert checked == 10
+
+
+def test_the_espo_control_table_on_the_results_page_is_the_committed_report():
+    """Each row of the page's ESPO-control table: the control report's return and steps."""
+    page = (DOCS_RESULTS.parent / "results.md").read_text()
+    report = DOCS_RESULTS / "main1m" / "controls" / "report_espo_mb"
+    steps = {(r["env"], r["algo"]): r for r in read_csv(report / "diagnostics.csv")}
+    rows = read_csv(report / "results.csv")
+    for row in rows:
+        threshold = row["algo"].split("early_stop_delta=")[1].rstrip("]")
+        prefix = f"| {row['env']} | `{row['algo'].split('[')[0]}`"
+        line = next(
+            line
+            for line in page.splitlines()
+            if line.startswith(prefix) and f"| {threshold} | {row['n_seeds']} |" in line
+        )
+        mean, low, high = (float(row[k]) for k in ("mean", "ci_low", "ci_high"))
+        assert f"| {mean:,.0f} [{low:,.0f}, {high:,.0f}] |" in line, line
+        diag = steps[(row["env"], row["algo"])]
+        step, step_low, step_high = (
+            float(diag[f"early_stop_step_{k}"]) for k in ("mean", "ci_low", "ci_high")
+        )
+        assert f"| {step:.1f} [{step_low:.1f}, {step_high:.1f}] |" in line, line
+    assert len(rows) == 6  # espo_mb, sd_espo_mb and the control, on each task

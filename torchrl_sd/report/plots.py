@@ -297,7 +297,7 @@ def plot_aggregates(rows: list[dict[str, Any]], group: str, path: Path) -> bool:
     names_of = [
         [
             (r["algo"] if r["metric"] == "iqm" else f"{r['algo']} > {r['baseline']}")
-            + f" ({_runs_and_tasks(int(r['n_runs']), int(r['n_tasks']))})"
+            + f" ({_runs_and_tasks(r['n_runs'], r['n_tasks'])})"
             for r in panel_rows
         ]
         for _, panel_rows in panels

@@ -33,6 +33,9 @@ hydra:
     # a SLURM sweep on a cluster without job accounting polls squeue, not sacct (torchrl_sd/training/slurm.py)
     slurm_accounting:
       _target_: torchrl_sd.training.slurm.SlurmAccountingCallback
+    # a SLURM job ignores SIGTERM, so that the scontrol of a requeue outlives it (same file)
+    slurm_requeue:
+      _target_: torchrl_sd.training.slurm.SlurmRequeueCallback
   job:
     chdir: false
     config:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -230,7 +231,27 @@ def test_requeued_job_resumes_and_ends_like_an_uninterrupted_run(tmp_path: Path)
 # -- timeout: a time limit shorter than the run; submitit requeues it (max_num_timeout) -----------
 
 
-def test_job_past_its_time_limit_is_requeued_and_completes(tmp_path: Path) -> None:
+def lingering_scontrol(bin_dir: Path) -> Path:
+    """A folder whose ``scontrol`` is SLURM's, but one that stays 3 s after a ``requeue``.
+
+    The requeue SIGTERMs every process of the job, and SIGKILLs them KillWait (2) s later: an
+    ``scontrol`` still alive then is hit by both. SLURM's own usually exits first; once in CI it
+    did not, and submitit reported the requeued job as failed (scontrol died with SIGTERM).
+    """
+    real = shutil.which("scontrol")
+    assert real, "no scontrol on PATH"
+    bin_dir.mkdir()
+    wrapper = bin_dir / "scontrol"
+    wrapper.write_text(
+        f'#!/bin/sh\n"{real}" "$@" || exit $?\n[ "$1" = requeue ] && sleep 3\nexit 0\n'
+    )
+    wrapper.chmod(0o755)
+    return bin_dir
+
+
+def test_job_past_its_time_limit_is_requeued_and_completes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # timeout_min=1 is SLURM's smallest limit. SLURM sends the signal at its time-limit check
     # (every 30 s) once less than signal_delay_s + 30 s remain: with signal_delay_s=1, 29 to
     # 59 s into each start, when submitit's handler is in place (at 30, a start was signalled
@@ -254,6 +275,9 @@ def test_job_past_its_time_limit_is_requeued_and_completes(tmp_path: Path) -> No
     on_slurm.mkdir()
     local.mkdir()
     reference = start_recipe(local, "-m", *run)
+    # every requeue's scontrol outlives the SIGTERM it causes: the job must ignore it
+    bin_dir = lingering_scontrol(tmp_path / "bin")
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
     sweep = start_recipe(on_slurm, "-m", *SLURM, *limits, *run)
     try:  # each start takes a minute; on a loaded machine it takes several
         stdout, stderr = sweep.communicate(timeout=900)

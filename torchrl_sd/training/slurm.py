@@ -8,11 +8,21 @@ sweep waiting forever, its state unknown. :class:`SlurmAccountingCallback`, a Hy
 that ``conf/config.yaml`` enables, checks ``sacct`` once when a ``hydra/launcher=slurm`` sweep
 starts; when it does not answer, it says so in one line and gives submitit a watcher that reads
 ``squeue`` (:class:`SqueueInfoWatcher`). With accounting, nothing changes.
+
+A job that submitit requeues (time limit, preemption) runs ``scontrol requeue`` from its
+``SIGUSR2`` handler, and the requeue makes SLURM send ``SIGTERM`` to every process of the job,
+that ``scontrol`` too. submitit's own ``SIGTERM`` handler (it only logs) is a Python function,
+which a child process does not inherit, so an ``scontrol`` still running when the signal lands
+dies of it, and submitit reports the job as failed although SLURM requeued it.
+:class:`SlurmRequeueCallback`, also enabled in ``conf/config.yaml``, makes the job ignore
+``SIGTERM`` (:func:`ignore_sigterm_in_slurm_job`), which a child does inherit.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import signal
 import subprocess
 from typing import Any
 
@@ -80,3 +90,23 @@ class SlurmAccountingCallback(Callback):
 
         SlurmJob.watcher = make_squeue_watcher()
         log.info("sacct cannot report job states (%s); job states come from squeue", problem)
+
+
+def ignore_sigterm_in_slurm_job() -> bool:
+    """In a submitit SLURM job, set ``SIGTERM`` to ignored; elsewhere do nothing.
+
+    Returns whether it did. SLURM follows ``SIGTERM`` with ``SIGKILL`` ``KillWait`` seconds
+    later, so a job still ends; what changes is that a child started in between (the
+    ``scontrol requeue`` of a requeue) finishes instead of dying of the signal.
+    """
+    if os.environ.get("SUBMITIT_EXECUTOR") != "slurm":
+        return False
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    return True
+
+
+class SlurmRequeueCallback(Callback):
+    """In each SLURM job, before the run: ignore ``SIGTERM``, so that a requeue completes."""
+
+    def on_job_start(self, config: DictConfig, **kwargs: Any) -> None:
+        ignore_sigterm_in_slurm_job()

@@ -15,7 +15,8 @@ that ``scontrol`` too. submitit's own ``SIGTERM`` handler (it only logs) is a Py
 which a child process does not inherit, so an ``scontrol`` still running when the signal lands
 dies of it, and submitit reports the job as failed although SLURM requeued it.
 :class:`SlurmRequeueCallback`, also enabled in ``conf/config.yaml``, makes the job ignore
-``SIGTERM`` (:func:`ignore_sigterm_in_slurm_job`), which a child does inherit.
+``SIGTERM`` from the requeue signal on (:func:`ignore_sigterm_once_requeued`), which a child
+does inherit.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import logging
 import os
 import signal
 import subprocess
+from types import FrameType
 from typing import Any
 
 from hydra.experimental.callback import Callback
@@ -92,21 +94,34 @@ class SlurmAccountingCallback(Callback):
         log.info("sacct cannot report job states (%s); job states come from squeue", problem)
 
 
-def ignore_sigterm_in_slurm_job() -> bool:
-    """In a submitit SLURM job, set ``SIGTERM`` to ignored; elsewhere do nothing.
+def ignore_sigterm_once_requeued() -> bool:
+    """In a submitit SLURM job, make submitit's requeue signal handler ignore ``SIGTERM`` first.
 
-    Returns whether it did. SLURM follows ``SIGTERM`` with ``SIGKILL`` ``KillWait`` seconds
-    later, so a job still ends; what changes is that a child started in between (the
-    ``scontrol requeue`` of a requeue) finishes instead of dying of the signal.
+    Returns whether it did (not outside a submitit SLURM job, nor where no handler is set).
+    From the requeue signal on, ``SIGTERM`` is ignored, by the job and by the ``scontrol
+    requeue`` it then starts (an ignored signal stays ignored across ``exec``); SLURM's
+    ``SIGKILL``, ``KillWait`` seconds after its ``SIGTERM``, still ends the job. Before that
+    signal nothing changes, so a worker process started by the run still ends at ``SIGTERM``.
     """
     if os.environ.get("SUBMITIT_EXECUTOR") != "slurm":
         return False
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    from submitit.slurm.slurm import SlurmJobEnvironment
+
+    requeue_signal = getattr(signal, "SIG" + SlurmJobEnvironment.USR_SIG)
+    requeue = signal.getsignal(requeue_signal)
+    if not callable(requeue):
+        return False
+
+    def ignore_sigterm_then_requeue(signum: int, frame: FrameType | None) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        requeue(signum, frame)
+
+    signal.signal(requeue_signal, ignore_sigterm_then_requeue)
     return True
 
 
 class SlurmRequeueCallback(Callback):
-    """In each SLURM job, before the run: ignore ``SIGTERM``, so that a requeue completes."""
+    """In each SLURM job, before the run: a requeue ignores ``SIGTERM``, so that it completes."""
 
     def on_job_start(self, config: DictConfig, **kwargs: Any) -> None:
-        ignore_sigterm_in_slurm_job()
+        ignore_sigterm_once_requeued()

@@ -7,7 +7,8 @@ diagnostics, aggregates, performance profiles) into OUT (default: DIR/report of 
 
 ``python recipes/report.py archive DIR... --to RECORDS`` writes a compressed record of every
 finished run under DIR into RECORDS (e.g. docs/results/<sweep>/runs/), from which the report is
-written as from the run directories. See docs/reports.md.
+written as from the run directories. ``python recipes/report.py rebuild OUT...`` writes each
+report OUT again from the inputs and arguments its arguments.json names. See docs/reports.md.
 """
 
 import sys

@@ -758,7 +758,7 @@ def test_report_from_records_equals_report_from_runs(tmp_path: Path):
     from_records = report_files(tmp_path / "from_records")
     assert sorted(from_runs) == sorted(from_records)
     for name in from_runs:
-        if name != "runs.csv":
+        if name not in ("runs.csv", "arguments.json"):  # arguments.json: the inputs differ
             assert from_records[name] == from_runs[name], name
     # runs.csv: the same but for the machine and the commit, which only records know
     rows_runs = read_csv(tmp_path / "from_runs" / "runs.csv")
@@ -773,6 +773,62 @@ def test_report_from_records_equals_report_from_runs(tmp_path: Path):
     assert all(r["machine"] == cpu_model() != "" for r in rows_records)
     first = next(r for r in rows_records if r["path"].endswith("algo=ppo,seed=0"))
     assert first["wall_time"] == "12.5"
+
+
+def test_rebuild_writes_a_moved_report_again_from_its_arguments(tmp_path: Path):
+    """arguments.json names the inputs relative to the report, so a copied tree rebuilds."""
+    import shutil
+
+    tree = tmp_path / "docs"
+    for seed, final in enumerate([10.0, 20.0, 30.0]):
+        for delta, shift in ((0.1, 1.0), (0.3, 7.0)):
+            run_dir = tree / "runs" / f"sd{delta}s{seed}"
+            run = write_run(run_dir, "dog-run", "sd_ppo", seed, final + shift)
+            config = run / "config.yaml"
+            config.write_text(config.read_text().replace("delta: 0.5", f"delta: {delta}"))
+        write_run(tree / "other" / f"ppo{seed}", "dog-run", "ppo", seed, final)
+    out = tree / "report"
+    args = [str(tree / "runs"), str(tree / "other"), "--out", str(out), "--reps", "40"]
+    args += ["--seed", "3", "--group-by", "algo.dropout.delta", "--no-figures"]
+    assert main([*args, "--versus", "sd_ppo[delta=0.3]:sd_ppo[delta=0.1]"]) == 0
+    assert json.loads((out / "arguments.json").read_text()) == {
+        "inputs": ["../runs", "../other"],
+        "include_unfinished": False,
+        "group_by": ["algo.dropout.delta"],
+        "versus": ["sd_ppo[delta=0.3]:sd_ppo[delta=0.1]"],
+        "reps": 40,
+        "seed": 3,
+        "figures": False,
+    }
+    written = report_files(out)
+    assert "sd_ppo[delta=0.3]" in written["results.csv"].decode()
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(tree, moved)
+    for path in (moved / "report").iterdir():
+        path.unlink()
+    (moved / "report" / "arguments.json").write_bytes(written["arguments.json"])
+    assert main(["rebuild", str(moved / "report")]) == 0
+    rebuilt = report_files(moved / "report")
+    assert sorted(rebuilt) == sorted(written)
+    for name in written:
+        if name != "runs.csv":  # its paths are the moved ones
+            assert rebuilt[name] == written[name], name
+
+
+def test_rebuild_names_a_report_it_cannot_rebuild_and_writes_none(tmp_path: Path, capsys):
+    import shutil
+
+    write_run(tmp_path / "runs" / "a", "dog-run", "ppo", 0, 1.0)
+    good = tmp_path / "good"
+    assert main([str(tmp_path / "runs"), "--out", str(good), "--no-figures", "--reps", "5"]) == 0
+    (good / "results.csv").unlink()
+    (tmp_path / "bare").mkdir()
+    assert main(["rebuild", str(good), str(tmp_path / "bare")]) == 2
+    assert f"{tmp_path / 'bare' / 'arguments.json'}: cannot be read" in capsys.readouterr().err
+    assert not (good / "results.csv").exists()
+    shutil.rmtree(tmp_path / "runs")
+    assert main(["rebuild", str(good)]) == 2
+    assert f"its input {tmp_path / 'runs'} does not exist" in capsys.readouterr().err
 
 
 def test_git_keeps_records_under_docs_results():
@@ -851,43 +907,35 @@ def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
 # ------------------------------------------------------- committed reports and their records
 
 DOCS_RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
-ESPO_MB_RECORDS = [
-    f"main1m/runs/{env}/{algo}"
-    for env in ("halfcheetah", "walker2d")
-    for algo in ("espo_mb", "sd_espo_mb")
-]
-#: Every committed report written from run records: its directory -> the records it was written
-#: from and its --group-by keys (the command is in the README beside it).
-REPORTS_FROM_RECORDS: dict[str, tuple[list[str], tuple[str, ...]]] = {
-    "main1m/report": (["main1m/runs"], ()),
-    "main10m/report": (["main10m/runs"], ()),
-    "main1m/controls/report_espo_mb": (
-        [
-            *ESPO_MB_RECORDS,
-            "main1m/controls/runs/halfcheetah/espo_mb",
-            "main1m/controls/runs/walker2d/espo_mb",
-        ],
-        ("algo.early_stop_delta",),
-    ),
-}
+#: Every committed report written from run records: a report*/ directory. The reports of the
+#: 300k-frame sweeps, which predate run records, lie elsewhere.
+COMMITTED_REPORTS = sorted(
+    str(path.parent.relative_to(DOCS_RESULTS))
+    for path in DOCS_RESULTS.glob("**/report*/results.csv")
+)
 
 
-def test_every_report_written_from_records_is_rebuilt_below():
-    """Every committed report*/ directory is rebuilt below.
+def test_every_committed_report_was_written_from_committed_records_alone():
+    """Its arguments.json names inputs under docs/results/ that hold run records only."""
+    from torchrl_sd.report.cli import report_arguments
+    from torchrl_sd.report.records import RECORD_SUFFIX
 
-    The reports of the 300k-frame sweeps, which predate run records, lie elsewhere.
-    """
-    committed = {
-        str(path.parent.relative_to(DOCS_RESULTS))
-        for path in DOCS_RESULTS.glob("**/report*/results.csv")
-    }
-    assert committed == set(REPORTS_FROM_RECORDS)
+    assert {"main1m/report", "main10m/report", "main1m/controls/report_espo_mb"} <= set(
+        COMMITTED_REPORTS
+    )
+    for report_dir in COMMITTED_REPORTS:
+        for path in report_arguments(DOCS_RESULTS / report_dir)["dirs"]:
+            assert path.is_relative_to(DOCS_RESULTS), (report_dir, path)
+            runs = find_run_dirs(path)
+            assert runs, (report_dir, path)
+            assert all(run.name.endswith(RECORD_SUFFIX) for run in runs), (report_dir, path)
 
 
-@pytest.mark.parametrize("report_dir", sorted(REPORTS_FROM_RECORDS))
+@pytest.mark.parametrize("report_dir", COMMITTED_REPORTS)
 def test_a_committed_report_rebuilds_from_its_records(report_dir: str, tmp_path: Path):
-    """Every number of the committed tables comes from the committed records (default reps)."""
+    """Every number of the committed tables comes from the records its arguments.json names."""
     from torchrl_sd.report.cells import build_cells
+    from torchrl_sd.report.cli import report_arguments
     from torchrl_sd.report.diagnostics import (
         OVER_TRAINING_COLUMNS,
         diagnostics_columns,
@@ -898,8 +946,11 @@ def test_a_committed_report_rebuilds_from_its_records(report_dir: str, tmp_path:
     from torchrl_sd.report.results import RESULTS_COLUMNS, results_rows
     from torchrl_sd.report.runs import load_runs
 
-    inputs, group_by = REPORTS_FROM_RECORDS[report_dir]
-    cells = build_cells(load_runs([DOCS_RESULTS / path for path in inputs], group_by))
+    arguments = report_arguments(DOCS_RESULTS / report_dir)
+    runs = load_runs(arguments["dirs"], tuple(arguments["group_by"]))
+    cells = build_cells(
+        runs, arguments["include_unfinished"], reps=arguments["reps"], seed=arguments["seed"]
+    )
     tables = {
         "results.csv": (RESULTS_COLUMNS, results_rows(cells)),
         "diagnostics.csv": (diagnostics_columns(), diagnostics_rows(cells)),

@@ -3,11 +3,15 @@
 ``python recipes/report.py DIR... [--out OUT]`` writes the report of the runs under ``DIR``;
 ``python recipes/report.py archive DIR... --to RECORDS`` writes a record of every finished run
 under ``DIR`` into ``RECORDS``, from which the report is written as from the runs.
+``python recipes/report.py rebuild OUT...`` writes each report ``OUT`` again, from the runs and
+with the arguments that its ``arguments.json`` names.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,6 +26,10 @@ from torchrl_sd.report.runs import find_run_dirs, load_runs
 EXIT_BAD_INPUT = 2
 #: The first argument that selects the archive command instead of the report.
 ARCHIVE_COMMAND = "archive"
+#: The first argument that selects the rebuild command instead of the report.
+REBUILD_COMMAND = "rebuild"
+#: The file in a report's directory that names its inputs and arguments (:func:`write_report`).
+ARGUMENTS_FILE = "arguments.json"
 
 
 def _label_pair(text: str) -> tuple[str, str]:
@@ -37,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="report",
         description="Tables, aggregate statistics and figures of torchrl_sd training runs. "
-        f"'report {ARCHIVE_COMMAND} --help': keeping a record of runs.",
+        f"'report {ARCHIVE_COMMAND} --help': keeping a record of runs; "
+        f"'report {REBUILD_COMMAND} --help': writing a report again.",
     )
     parser.add_argument(
         "dirs",
@@ -102,6 +111,19 @@ def build_archive_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def build_rebuild_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``report rebuild``."""
+    parser = argparse.ArgumentParser(
+        prog=f"report {REBUILD_COMMAND}",
+        description=f"Write each report again, from the runs and with the arguments that its "
+        f"{ARGUMENTS_FILE} names (every report writes one).",
+    )
+    parser.add_argument(
+        "reports", nargs="+", metavar="OUT", help="report directories, e.g. docs/results/*/report"
+    )
+    return parser
+
+
 def _bad_input(dirs: Sequence[str]) -> str | None:
     for name in dirs:
         path = Path(name)
@@ -139,6 +161,8 @@ def write_report(
 
     Returns:
         A summary: ``runs``, ``counted``, ``files`` (the paths written) and ``warnings``.
+        ``out/arguments.json`` names the inputs (relative to ``out``) and the arguments, so that
+        :func:`rebuild_report` writes the same report again.
 
     Examples:
         >>> write_report(["multirun"], Path("report"), reps=2000)  # doctest: +SKIP
@@ -158,6 +182,16 @@ def write_report(
         write_csv(out / name, columns, rows)
         files.append(out / name)
 
+    arguments = {
+        "inputs": [os.path.relpath(Path(d).resolve(), out.resolve()) for d in dirs],
+        "include_unfinished": include_unfinished,
+        "group_by": list(group_by),
+        "versus": [f"{label}:{other}" for label, other in versus],
+        "reps": reps,
+        "seed": seed,
+        "figures": figures,
+    }
+    write(ARGUMENTS_FILE, json.dumps(arguments, indent=1) + "\n")
     write("results.md", results.render_results(cells, runs))
     write_table("results.csv", results.RESULTS_COLUMNS, results.results_rows(cells))
     write_table("runs.csv", results.RUNS_COLUMNS, results.runs_rows(runs, include_unfinished))
@@ -193,6 +227,52 @@ def write_report(
     }
 
 
+def report_arguments(out: Path) -> dict[str, object]:
+    """The keyword arguments of :func:`write_report` that wrote the report ``out``, from its
+    ``arguments.json``, with the input paths made absolute.
+
+    Raises:
+        ValueError: ``out`` has no readable ``arguments.json``, or an input is gone.
+    """
+    path = out / ARGUMENTS_FILE
+    try:
+        arguments = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{path}: cannot be read ({error})") from error
+    inputs = [(out / name).resolve() for name in arguments.pop("inputs")]
+    for name in inputs:
+        if not name.exists():
+            raise ValueError(f"{path}: its input {name} does not exist")
+    versus = [_label_pair(pair) for pair in arguments.pop("versus")]
+    return {"dirs": inputs, "out": out, "versus": versus, **arguments}
+
+
+def rebuild_report(out: Path) -> dict[str, object]:
+    """Write the report ``out`` again, as its ``arguments.json`` says; :func:`write_report`'s
+    summary."""
+    return write_report(**report_arguments(out))
+
+
+def rebuild_main(argv: Sequence[str]) -> int:
+    """``report rebuild OUT...``; returns the exit status (2 for bad input)."""
+    args = build_rebuild_parser().parse_args(argv)
+    try:  # every report's arguments first: a bad one stops before any is written
+        for out in args.reports:
+            report_arguments(Path(out))
+    except ValueError as error:
+        print(f"report {REBUILD_COMMAND}: error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for out in args.reports:
+        summary = rebuild_report(Path(out))
+        for warning in summary["warnings"]:
+            print(f"report {REBUILD_COMMAND}: warning: {warning}", file=sys.stderr)
+        print(
+            f"report {REBUILD_COMMAND}: {out}: {summary['runs']} runs, {summary['counted']} "
+            f"counted; wrote {len(summary['files'])} files"
+        )
+    return 0
+
+
 def archive_main(argv: Sequence[str]) -> int:
     """``report archive DIR... --to RECORDS``; returns the exit status (2 for bad input)."""
     args = build_archive_parser().parse_args(argv)
@@ -221,6 +301,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == [ARCHIVE_COMMAND]:
         return archive_main(argv[1:])
+    if argv[:1] == [REBUILD_COMMAND]:
+        return rebuild_main(argv[1:])
     args = build_parser().parse_args(argv)
     problem = _bad_input(args.dirs)
     if problem:

@@ -13,6 +13,6 @@ CSV), :mod:`~torchrl_sd.report.prose` (the explanatory text of the Markdown file
 :mod:`~torchrl_sd.report.reference` (the packaged reference scores and paper tables).
 """
 
-from torchrl_sd.report.cli import main, write_report
+from torchrl_sd.report.cli import main, rebuild_report, write_report
 
-__all__ = ["main", "write_report"]
+__all__ = ["main", "rebuild_report", "write_report"]

@@ -232,18 +232,19 @@ def test_requeued_job_resumes_and_ends_like_an_uninterrupted_run(tmp_path: Path)
 
 
 def lingering_scontrol(bin_dir: Path) -> Path:
-    """A folder whose ``scontrol`` is SLURM's, but one that stays 3 s after a ``requeue``.
+    """A folder whose ``scontrol`` is SLURM's, but one that stays 1 s after a ``requeue``.
 
-    The requeue SIGTERMs every process of the job, and SIGKILLs them KillWait (2) s later: an
-    ``scontrol`` still alive then is hit by both. SLURM's own usually exits first; once in CI it
-    did not, and submitit reported the requeued job as failed (scontrol died with SIGTERM).
+    The requeue SIGTERMs every process of the job (here some 0.1 s later), and SIGKILLs them
+    KillWait (2) s after that: an ``scontrol`` still alive is hit by the SIGTERM, and exits
+    before the SIGKILL. SLURM's own usually exits first; once in CI it did not, and submitit
+    reported the requeued job as failed (scontrol died with SIGTERM).
     """
     real = shutil.which("scontrol")
     assert real, "no scontrol on PATH"
     bin_dir.mkdir()
     wrapper = bin_dir / "scontrol"
     wrapper.write_text(
-        f'#!/bin/sh\n"{real}" "$@" || exit $?\n[ "$1" = requeue ] && sleep 3\nexit 0\n'
+        f'#!/bin/sh\n"{real}" "$@" || exit $?\n[ "$1" = requeue ] && sleep 1\nexit 0\n'
     )
     wrapper.chmod(0o755)
     return bin_dir

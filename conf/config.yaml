@@ -33,7 +33,7 @@ hydra:
     # a SLURM sweep on a cluster without job accounting polls squeue, not sacct (torchrl_sd/training/slurm.py)
     slurm_accounting:
       _target_: torchrl_sd.training.slurm.SlurmAccountingCallback
-    # a SLURM job ignores SIGTERM, so that the scontrol of a requeue outlives it (same file)
+    # from submitit's requeue signal on, a SLURM job ignores SIGTERM, so that the requeue's scontrol outlives it (same file)
     slurm_requeue:
       _target_: torchrl_sd.training.slurm.SlurmRequeueCallback
   job:

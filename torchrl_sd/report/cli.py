@@ -257,13 +257,12 @@ def rebuild_main(argv: Sequence[str]) -> int:
     """``report rebuild OUT...``; returns the exit status (2 for bad input)."""
     args = build_rebuild_parser().parse_args(argv)
     try:  # every report's arguments first: a bad one stops before any is written
-        for out in args.reports:
-            report_arguments(Path(out))
+        arguments = [report_arguments(Path(out)) for out in args.reports]
     except ValueError as error:
         print(f"report {REBUILD_COMMAND}: error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    for out in args.reports:
-        summary = rebuild_report(Path(out))
+    for out, report in zip(args.reports, arguments, strict=True):
+        summary = write_report(**report)
         for warning in summary["warnings"]:
             print(f"report {REBUILD_COMMAND}: warning: {warning}", file=sys.stderr)
         print(

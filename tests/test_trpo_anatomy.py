@@ -126,3 +126,35 @@ def test_a_trained_run_is_analysed_from_its_checkpoint(tmp_path: Path):
     for key, value in analysed["mean"].items():
         expected = sum(batch[key] for batch in analysed["batches"]) / 2
         assert value == pytest.approx(expected), key
+
+
+def test_the_table_gives_each_group_its_means_over_runs():
+    from torchrl_sd.training.trpo_anatomy import anatomy_table
+
+    def result(env, seed, iteration, full_gain, masked_gain, kept):
+        mean = dict.fromkeys(
+            (
+                "abs_advantage_kept",
+                "abs_advantage_dropped",
+                "masked_gain_dropped",
+                "step_cosine",
+            ),
+            0.5,
+        )
+        mean |= {"kept_fraction": kept, "full_gain_all": full_gain, "masked_gain_all": masked_gain}
+        return {"env": env, "algo": "sd_trpo", "max_kl": 0.01, "seed": seed, "iteration": iteration,
+                "mean": mean}  # fmt: skip
+
+    table = anatomy_table(
+        [
+            result("Walker2d-v5", 0, 976, 0.08, 0.02, 0.7),
+            result("Walker2d-v5", 1, 977, 0.04, 0.04, 0.8),
+            result("HalfCheetah-v5", 0, 976, 0.05, 0.05, 0.9),
+        ]
+    ).splitlines()
+    assert len(table) == 4  # heading, rule and one row per task
+    walker = next(line for line in table if line.startswith("| Walker2d-v5 "))
+    cells = [cell.strip() for cell in walker.strip("|").split("|")]
+    assert cells[:6] == ["Walker2d-v5", "`sd_trpo`", "0.01", "976-977", "2", "0.750"]
+    assert cells[7] == "0.0600 / 0.0300"
+    assert cells[8] == "0.50"  # the share of the mean gains, not the mean of the shares (0.625)

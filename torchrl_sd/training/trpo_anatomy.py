@@ -186,12 +186,58 @@ def analyse_run(run_dir: Path, *, batches: int = 4, rho: float | None = None) ->
     }
 
 
+#: The columns of :func:`anatomy_table` after the group's own: (heading, mean's key, format).
+TABLE_COLUMNS = (
+    ("kept fraction", "kept_fraction", "{:.3f}"),
+    ("mean \\|A\\| kept / dropped", ("abs_advantage_kept", "abs_advantage_dropped"), "{:.2f}"),
+    (
+        "gain over all samples, TRPO's step / SD-TRPO's",
+        ("full_gain_all", "masked_gain_all"),
+        "{:.4f}",
+    ),
+    ("SD-TRPO's gain as a share of TRPO's", None, "{:.2f}"),
+    ("SD-TRPO's gain on the dropped samples", "masked_gain_dropped", "{:.4f}"),
+    ("cosine of the two steps", "step_cosine", "{:.2f}"),
+)
+
+
+def anatomy_table(results: Sequence[dict[str, Any]]) -> str:
+    """A Markdown table of :func:`analyse_run` results: one row per task, algorithm, ``max_kl``
+    and checkpoint iteration range, each figure the mean over the group's runs of their means
+    over batches (the share: of the group's mean gains).
+    """
+    groups: dict[tuple[str, str, float], list[dict[str, Any]]] = {}
+    for result in results:
+        groups.setdefault((result["env"], result["algo"], result["max_kl"]), []).append(result)
+    headings = ["task", "checkpoint of", "max KL = rho", "iterations", "n"]
+    headings += [heading for heading, _, _ in TABLE_COLUMNS]
+    lines = ["| " + " | ".join(headings) + " |", "|" + "---|" * len(headings)]
+    for (env, algo, max_kl), runs in sorted(groups.items()):
+
+        def mean(key: str, runs: list[dict[str, Any]] = runs) -> float:
+            return sum(run["mean"][key] for run in runs) / len(runs)
+
+        iterations = sorted({run["iteration"] for run in runs})
+        span = f"{iterations[0]}" if len(iterations) == 1 else f"{iterations[0]}-{iterations[-1]}"
+        cells = [env, f"`{algo}`", f"{max_kl:g}", span, str(len(runs))]
+        for _, keys, fmt in TABLE_COLUMNS:
+            if keys is None:
+                cells.append(fmt.format(mean("masked_gain_all") / mean("full_gain_all")))
+            elif isinstance(keys, tuple):
+                cells.append(" / ".join(fmt.format(mean(key)) for key in keys))
+            else:
+                cells.append(fmt.format(mean(keys)))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories of TRPO runs")
     parser.add_argument("--batches", type=int, default=4, help="batches per run (default 4)")
     parser.add_argument("--rho", type=float, default=None, help="default: each run's max_kl")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON")
+    parser.add_argument("--table", type=Path, default=None, help="write a Markdown summary")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     args = parser.parse_args(argv)
     if args.batches < 1:
@@ -212,6 +258,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1) + "\n")
+    if args.table is not None:
+        args.table.parent.mkdir(parents=True, exist_ok=True)
+        args.table.write_text(anatomy_table(results))
     return 0
 
 

@@ -125,14 +125,21 @@ def analyse_run(run_dir: Path, *, batches: int = 4, rho: float | None = None) ->
         rho: SD-TRPO's threshold (default: the run's ``max_kl``, as the presets set it).
 
     Returns:
-        The run's algorithm, task, seed, iteration and ``rho``; per batch the anatomy
-        (``batches``) and its mean over them (``mean``).
+        The run's algorithm, task, seed, iteration, ``rho`` and ``max_kl``; the commits that
+        trained it (``trained_by``, from its summary when it has one) and analysed it
+        (``analysed_by``) and the machine; per batch the anatomy (``batches``) and its mean
+        over them (``mean``).
     """
     from torchrl_sd.training.agents import make_agent
     from torchrl_sd.training.builders import make_advantage
     from torchrl_sd.training.collectors import SimulatorCollector
     from torchrl_sd.training.envs import make_env
-    from torchrl_sd.training.run_files import CHECKPOINT_FILE
+    from torchrl_sd.training.run_files import (
+        CHECKPOINT_FILE,
+        git_commit,
+        machine_description,
+        read_summary,
+    )
 
     cfg = trpo_run_config(run_dir)
     algo = cfg.algo
@@ -181,6 +188,10 @@ def analyse_run(run_dir: Path, *, batches: int = 4, rho: float | None = None) ->
         "iteration": state["iteration"],
         "rho": rho,
         "max_kl": algo.max_kl,
+        # provenance: the code that trained the run, and the code and machine of the analysis
+        "trained_by": (read_summary(run_dir) or {}).get("code"),
+        "analysed_by": git_commit(Path(__file__)),
+        "machine": machine_description(),
         "batches": rows,
         "mean": {key: sum(row[key] for row in rows) / len(rows) for key in rows[0]},
     }

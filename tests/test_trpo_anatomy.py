@@ -159,3 +159,19 @@ def test_the_table_gives_each_group_its_means_over_runs():
     assert cells[:6] == ["Walker2d-v5", "`sd_trpo`", "0.01", "976-977", "2", "0.750"]
     assert cells[7] == "0.0600 / 0.0300"
     assert cells[8] == "0.50"  # the share of the mean gains, not the mean of the shares (0.625)
+
+
+ANATOMY = Path(__file__).resolve().parents[1] / "docs" / "results" / "main1m" / "controls"
+ANATOMY = ANATOMY / "trpo_anatomy"
+
+
+@pytest.mark.parametrize("results", sorted(p.name for p in ANATOMY.glob("*.json")))
+def test_each_committed_anatomy_table_is_its_results(results: str):
+    from torchrl_sd.training.trpo_anatomy import anatomy_table
+
+    analysed = json.loads((ANATOMY / results).read_text())
+    assert anatomy_table(analysed) == (ANATOMY / results).with_suffix(".md").read_text()
+    for result in analysed:  # every mean is that of its batches
+        for key, value in result["mean"].items():
+            batches = result["batches"]
+            assert value == pytest.approx(sum(b[key] for b in batches) / len(batches)), key

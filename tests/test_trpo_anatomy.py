@@ -143,8 +143,8 @@ def test_the_table_gives_each_group_its_means_over_runs():
             0.5,
         )
         mean |= {"kept_fraction": kept, "full_gain_all": full_gain, "masked_gain_all": masked_gain}
-        return {"env": env, "algo": "sd_trpo", "max_kl": 0.01, "seed": seed, "iteration": iteration,
-                "mean": mean}  # fmt: skip
+        return {"env": env, "algo": "sd_trpo", "max_kl": 0.01, "rho": 0.01, "seed": seed,
+                "iteration": iteration, "mean": mean}  # fmt: skip
 
     table = anatomy_table(
         [
@@ -153,6 +153,8 @@ def test_the_table_gives_each_group_its_means_over_runs():
             result("HalfCheetah-v5", 0, 976, 0.05, 0.05, 0.9),
         ]
     ).splitlines()
+    other_rho = result("HalfCheetah-v5", 1, 976, 0.05, 0.05, 0.9) | {"rho": 0.02}
+    assert "| 0.01 / 0.02 |" in anatomy_table([other_rho])
     assert len(table) == 4  # heading, rule and one row per task
     walker = next(line for line in table if line.startswith("| Walker2d-v5 "))
     cells = [cell.strip() for cell in walker.strip("|").split("|")]

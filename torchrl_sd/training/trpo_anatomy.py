@@ -122,7 +122,8 @@ def analyse_run(run_dir: Path, *, batches: int = 4, rho: float | None = None) ->
     Args:
         run_dir: a run directory of a ``trpo`` or ``sd_trpo`` run, with its checkpoint.
         batches: how many batches to collect and analyse.
-        rho: SD-TRPO's threshold (default: the run's ``max_kl``, as the presets set it).
+        rho: SD-TRPO's threshold (default: the run's ``algo.dropout.rho``, or for a TRPO run
+            its ``max_kl``, as the presets set ``rho``).
 
     Returns:
         The run's algorithm, task, seed, iteration, ``rho`` and ``max_kl``; the commits that
@@ -143,7 +144,8 @@ def analyse_run(run_dir: Path, *, batches: int = 4, rho: float | None = None) ->
 
     cfg = trpo_run_config(run_dir)
     algo = cfg.algo
-    rho = algo.max_kl if rho is None else rho
+    if rho is None:  # the run's own threshold; a TRPO run's: its max_kl, as the presets set it
+        rho = algo.dropout.rho if algo.dropout.rho is not None else algo.max_kl
     if not rho > 0:
         raise ValueError(f"rho must be positive, got {rho}.")
     checkpoint_path = run_dir / CHECKPOINT_FILE
@@ -217,20 +219,22 @@ def anatomy_table(results: Sequence[dict[str, Any]]) -> str:
     and checkpoint iteration range, each figure the mean over the group's runs of their means
     over batches (the share: of the group's mean gains).
     """
-    groups: dict[tuple[str, str, float], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, str, float, float], list[dict[str, Any]]] = {}
     for result in results:
-        groups.setdefault((result["env"], result["algo"], result["max_kl"]), []).append(result)
-    headings = ["task", "checkpoint of", "max KL = rho", "iterations", "n"]
+        key = (result["env"], result["algo"], result["max_kl"], result["rho"])
+        groups.setdefault(key, []).append(result)
+    headings = ["task", "checkpoint of", "max KL / rho", "iterations", "n"]
     headings += [heading for heading, _, _ in TABLE_COLUMNS]
     lines = ["| " + " | ".join(headings) + " |", "|" + "---|" * len(headings)]
-    for (env, algo, max_kl), runs in sorted(groups.items()):
+    for (env, algo, max_kl, rho), runs in sorted(groups.items()):
 
         def mean(key: str, runs: list[dict[str, Any]] = runs) -> float:
             return sum(run["mean"][key] for run in runs) / len(runs)
 
         iterations = sorted({run["iteration"] for run in runs})
         span = f"{iterations[0]}" if len(iterations) == 1 else f"{iterations[0]}-{iterations[-1]}"
-        cells = [env, f"`{algo}`", f"{max_kl:g}", span, str(len(runs))]
+        thresholds = f"{max_kl:g}" if max_kl == rho else f"{max_kl:g} / {rho:g}"
+        cells = [env, f"`{algo}`", thresholds, span, str(len(runs))]
         for _, keys, fmt in TABLE_COLUMNS:
             if keys is None:
                 cells.append(fmt.format(mean("masked_gain_all") / mean("full_gain_all")))
@@ -246,7 +250,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories of TRPO runs")
     parser.add_argument("--batches", type=int, default=4, help="batches per run (default 4)")
-    parser.add_argument("--rho", type=float, default=None, help="default: each run's max_kl")
+    parser.add_argument(
+        "--rho", type=float, default=None, help="default: each run's rho (a TRPO run's: its max_kl)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON")
     parser.add_argument("--table", type=Path, default=None, help="write a Markdown summary")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")

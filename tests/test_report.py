@@ -1031,3 +1031,24 @@ def test_the_espo_control_table_on_the_results_page_is_the_committed_report():
         )
         assert f"| {step:.1f} [{step_low:.1f}, {step_high:.1f}] |" in line, line
     assert len(rows) == 6  # espo_mb, sd_espo_mb and the control, on each task
+
+
+def test_the_trpo_table_on_the_results_page_is_the_committed_report():
+    """Each row of the page's TRPO table: the TRPO report's return, kept fraction and range."""
+    page = (DOCS_RESULTS.parent / "results.md").read_text()
+    report = DOCS_RESULTS / "main1m" / "controls" / "report_trpo"
+    diagnostics = {(r["env"], r["algo"]): r for r in read_csv(report / "diagnostics.csv")}
+    rows = read_csv(report / "results.csv")
+    for row in rows:
+        algo, threshold = row["algo"].rstrip("]").split("[max_kl=")
+        prefix = f"| {row['env']} | `{algo}` | {threshold} | {row['n_seeds']} |"
+        (line,) = [line for line in page.splitlines() if line.startswith(prefix)]
+        mean, low, high = (float(row[k]) for k in ("mean", "ci_low", "ci_high"))
+        assert f"| {mean:,.0f} [{low:,.0f}, {high:,.0f}] |" in line, line
+        diag = diagnostics[(row["env"], row["algo"])]
+        kept = float(diag["kept_fraction_mean"])
+        assert f"| {'1' if kept == 1 else f'{kept:.3f}'} |" in line, line
+        high_log, low_log = (float(diag[f"log_ratio_{k}_mean"]) for k in ("max", "min"))
+        assert f"| {high_log:.3f} / {low_log:.3f} |" in line, line
+    assert len(rows) == 8  # trpo and sd_trpo at two thresholds, on each task
+    assert {row["n_seeds"] for row in rows} == {"5"}

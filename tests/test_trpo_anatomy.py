@@ -177,3 +177,14 @@ def test_each_committed_anatomy_table_is_its_results(results: str):
         for key, value in result["mean"].items():
             batches = result["batches"]
             assert value == pytest.approx(sum(b[key] for b in batches) / len(batches)), key
+
+
+def test_the_anatomy_rows_on_the_results_page_are_the_committed_tables():
+    page = (ANATOMY.parents[3] / "results.md").read_text().splitlines()
+    rows = [
+        line
+        for name in ("start.md", "end.md")
+        for line in (ANATOMY / name).read_text().splitlines()[2:]
+    ]
+    on_page = [line for line in page if line in rows]
+    assert len(on_page) == len(rows) == 12  # 4 at the start, 8 at the end

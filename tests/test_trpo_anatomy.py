@@ -181,10 +181,10 @@ def test_each_committed_anatomy_table_is_its_results(results: str):
 
 def test_the_anatomy_rows_on_the_results_page_are_the_committed_tables():
     page = (ANATOMY.parents[3] / "results.md").read_text().splitlines()
-    rows = [
-        line
-        for name in ("start.md", "end.md")
-        for line in (ANATOMY / name).read_text().splitlines()[2:]
-    ]
-    on_page = [line for line in page if line in rows]
-    assert len(on_page) == len(rows) == 12  # 4 at the start, 8 at the end
+    tables = sorted(ANATOMY.glob("*.md"))
+    assert {"start.md", "end.md"} <= {table.name for table in tables}
+    for table in tables:
+        rows = table.read_text().splitlines()[2:]
+        assert rows, table.name
+        missing = [row for row in rows if row not in page]
+        assert not missing, (table.name, missing)

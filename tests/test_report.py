@@ -1009,6 +1009,12 @@ def test_the_per_task_probabilities_on_the_results_page_are_the_committed_report
     assert checked == 10
 
 
+def return_cell(row: dict[str, str]) -> str:
+    """A report row's final return as the page's tables write it: mean [95% CI]."""
+    mean, low, high = (float(row[k]) for k in ("mean", "ci_low", "ci_high"))
+    return f"| {mean:,.0f} [{low:,.0f}, {high:,.0f}] |"
+
+
 def test_the_espo_control_table_on_the_results_page_is_the_committed_report():
     """Each row of the page's ESPO-control table: the control report's return and steps."""
     page = (DOCS_RESULTS.parent / "results.md").read_text()
@@ -1023,8 +1029,7 @@ def test_the_espo_control_table_on_the_results_page_is_the_committed_report():
             for line in page.splitlines()
             if line.startswith(prefix) and f"| {threshold} | {row['n_seeds']} |" in line
         )
-        mean, low, high = (float(row[k]) for k in ("mean", "ci_low", "ci_high"))
-        assert f"| {mean:,.0f} [{low:,.0f}, {high:,.0f}] |" in line, line
+        assert return_cell(row) in line, line
         diag = steps[(row["env"], row["algo"])]
         step, step_low, step_high = (
             float(diag[f"early_stop_step_{k}"]) for k in ("mean", "ci_low", "ci_high")
@@ -1043,8 +1048,7 @@ def test_the_trpo_table_on_the_results_page_is_the_committed_report():
         algo, threshold = row["algo"].rstrip("]").split("[max_kl=")
         prefix = f"| {row['env']} | `{algo}` | {threshold} | {row['n_seeds']} |"
         (line,) = [line for line in page.splitlines() if line.startswith(prefix)]
-        mean, low, high = (float(row[k]) for k in ("mean", "ci_low", "ci_high"))
-        assert f"| {mean:,.0f} [{low:,.0f}, {high:,.0f}] |" in line, line
+        assert return_cell(row) in line, line
         diag = diagnostics[(row["env"], row["algo"])]
         kept = float(diag["kept_fraction_mean"])
         assert f"| {'1' if kept == 1 else f'{kept:.3f}'} |" in line, line

@@ -156,6 +156,8 @@ def analyse_run(run_dir: Path, *, batches: int = 4, rho: float | None = None) ->
     env.set_state(state["env"])
     torch.set_rng_state(state["torch_rng"])
     actor, critic = make_agent(env, share_torso=False)
+    # the update's settings from the run's config, with SD-TRPO's threshold set (a TRPO run's is
+    # None); not make_loss, which reads keys that the configs of older commits do not have
     loss = SDTRPOLoss(
         actor,
         critic,

@@ -1015,18 +1015,25 @@ def return_cell(row: dict[str, str]) -> str:
     return f"| {mean:,.0f} [{low:,.0f}, {high:,.0f}] |"
 
 
+def page_and_control_report(
+    name: str,
+) -> tuple[list[str], dict[tuple[str, str], dict[str, str]], list[dict[str, str]]]:
+    """The results page's lines, and a control report's diagnostics by (env, algo) and results."""
+    page = (DOCS_RESULTS.parent / "results.md").read_text().splitlines()
+    report = DOCS_RESULTS / "main1m" / "controls" / name
+    diagnostics = {(r["env"], r["algo"]): r for r in read_csv(report / "diagnostics.csv")}
+    return page, diagnostics, read_csv(report / "results.csv")
+
+
 def test_the_espo_control_table_on_the_results_page_is_the_committed_report():
     """Each row of the page's ESPO-control table: the control report's return and steps."""
-    page = (DOCS_RESULTS.parent / "results.md").read_text()
-    report = DOCS_RESULTS / "main1m" / "controls" / "report_espo_mb"
-    steps = {(r["env"], r["algo"]): r for r in read_csv(report / "diagnostics.csv")}
-    rows = read_csv(report / "results.csv")
+    page, steps, rows = page_and_control_report("report_espo_mb")
     for row in rows:
         threshold = row["algo"].split("early_stop_delta=")[1].rstrip("]")
         prefix = f"| {row['env']} | `{row['algo'].split('[')[0]}`"
         line = next(
             line
-            for line in page.splitlines()
+            for line in page
             if line.startswith(prefix) and f"| {threshold} | {row['n_seeds']} |" in line
         )
         assert return_cell(row) in line, line
@@ -1040,14 +1047,11 @@ def test_the_espo_control_table_on_the_results_page_is_the_committed_report():
 
 def test_the_trpo_table_on_the_results_page_is_the_committed_report():
     """Each row of the page's TRPO table: the TRPO report's return, kept fraction and range."""
-    page = (DOCS_RESULTS.parent / "results.md").read_text()
-    report = DOCS_RESULTS / "main1m" / "controls" / "report_trpo"
-    diagnostics = {(r["env"], r["algo"]): r for r in read_csv(report / "diagnostics.csv")}
-    rows = read_csv(report / "results.csv")
+    page, diagnostics, rows = page_and_control_report("report_trpo")
     for row in rows:
         algo, threshold = row["algo"].rstrip("]").split("[max_kl=")
         prefix = f"| {row['env']} | `{algo}` | {threshold} | {row['n_seeds']} |"
-        (line,) = [line for line in page.splitlines() if line.startswith(prefix)]
+        (line,) = [line for line in page if line.startswith(prefix)]
         assert return_cell(row) in line, line
         diag = diagnostics[(row["env"], row["algo"])]
         kept = float(diag["kept_fraction_mean"])

@@ -121,7 +121,7 @@ def test_a_trained_run_is_analysed_from_its_checkpoint(tmp_path: Path):
         0.01,
     )
     assert len(analysed["batches"]) == 2
-    assert analysed["trained_by"]["commit"] == analysed["analysed_by"]["commit"]  # one checkout
+    assert analysed["trained_by"] == analysed["analysed_by"]  # one checkout, the same commit
     assert 0 < analysed["mean"]["kept_fraction"] < 1
     assert all(math.isfinite(value) for value in analysed["mean"].values())
     for key, value in analysed["mean"].items():

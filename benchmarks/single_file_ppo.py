@@ -40,6 +40,7 @@ import json
 import math
 import os
 import platform
+import subprocess
 import time
 from collections import deque
 from collections.abc import Callable
@@ -63,6 +64,27 @@ def print_table(rows: list[list[str]], header: list[str]) -> None:
     print("  ".join("-" * width for width in widths))
     for row in rows:
         print(line.format(*row))
+
+
+def code_commit() -> dict[str, Any] | None:
+    """The commit of the checkout holding this file and whether it has changes; None outside git."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(Path(__file__).parent), *args],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=30,
+        ).stdout.strip()
+
+    try:
+        return {
+            "commit": git("rev-parse", "HEAD"),
+            "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+        }
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def machine_info() -> dict[str, Any]:
@@ -473,6 +495,7 @@ class RunDirectory:
             "frames": frames,
             "wall_time": wall,
             "final_return": float(np.mean(last)) if last else None,
+            "code": code_commit(),  # the report's records name their commit from it
             "machine": machine_info(),
             "error": None,
         }

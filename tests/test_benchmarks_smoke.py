@@ -76,6 +76,17 @@ def test_single_file_ppo_run_dir_reads_as_a_run(tmp_path: Path) -> None:
         3,
     )
     assert run_.final_return == pytest.approx(sum(returns[-10:]) / 10)
+    # the summary names the commit of the checkout, which the run's record keeps
+    head = subprocess.run(
+        ["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"],
+        capture_output=True,
+        text=True,
+    )
+    code = json.loads((tmp_path / "run" / "summary.json").read_text())["code"]
+    if head.returncode == 0:
+        assert code["commit"] == head.stdout.strip()
+    else:
+        assert code is None
 
 
 def test_bench_end_to_end_smoke(tmp_path: Path) -> None:

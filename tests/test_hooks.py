@@ -176,6 +176,7 @@ def make_pendulum_trainer(delta_es: float, frames_per_batch: int = 16, n_batches
         total_frames=total_frames,
         auto_register_policy_transforms=False,
     )
+    collector.set_seed(0)  # the pendulum's start states too: the 0.2 case needs a mid-run stop
     loss = SDESPOLoss(actor, critic, delta=0.25)
     optimizer = torch.optim.Adam(loss.parameters(), lr=0.05)
     trainer = Trainer(

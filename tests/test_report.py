@@ -1015,19 +1015,19 @@ def return_cell(row: dict[str, str]) -> str:
     return f"| {mean:,.0f} [{low:,.0f}, {high:,.0f}] |"
 
 
-def page_and_control_report(
+def page_and_report(
     name: str,
 ) -> tuple[list[str], dict[tuple[str, str], dict[str, str]], list[dict[str, str]]]:
-    """The results page's lines, and a control report's diagnostics by (env, algo) and results."""
+    """The results page's lines, and a committed report's diagnostics by (env, algo) and results."""
     page = (DOCS_RESULTS.parent / "results.md").read_text().splitlines()
-    report = DOCS_RESULTS / "main1m" / "controls" / name
+    report = DOCS_RESULTS / name
     diagnostics = {(r["env"], r["algo"]): r for r in read_csv(report / "diagnostics.csv")}
     return page, diagnostics, read_csv(report / "results.csv")
 
 
 def test_the_espo_control_table_on_the_results_page_is_the_committed_report():
     """Each row of the page's ESPO-control table: the control report's return and steps."""
-    page, steps, rows = page_and_control_report("report_espo_mb")
+    page, steps, rows = page_and_report("main1m/controls/report_espo_mb")
     for row in rows:
         threshold = row["algo"].split("early_stop_delta=")[1].rstrip("]")
         prefix = f"| {row['env']} | `{row['algo'].split('[')[0]}`"
@@ -1047,7 +1047,7 @@ def test_the_espo_control_table_on_the_results_page_is_the_committed_report():
 
 def test_the_trpo_table_on_the_results_page_is_the_committed_report():
     """Each row of the page's TRPO table: the TRPO report's return, kept fraction and range."""
-    page, diagnostics, rows = page_and_control_report("report_trpo")
+    page, diagnostics, rows = page_and_report("main1m/controls/report_trpo")
     for row in rows:
         algo, threshold = row["algo"].rstrip("]").split("[max_kl=")
         prefix = f"| {row['env']} | `{algo}` | {threshold} | {row['n_seeds']} |"
@@ -1059,4 +1059,23 @@ def test_the_trpo_table_on_the_results_page_is_the_committed_report():
         high_log, low_log = (float(diag[f"log_ratio_{k}_mean"]) for k in ("max", "min"))
         assert f"| {high_log:.3f} / {low_log:.3f} |" in line, line
     assert len(rows) == 8  # trpo and sd_trpo at two thresholds, on each task
+    assert {row["n_seeds"] for row in rows} == {"5"}
+
+
+def test_the_full_batch_espo_table_on_the_results_page_is_the_committed_report():
+    """Each row of the page's full-batch ESPO table: the report's return, steps, kept fraction."""
+    page, diagnostics, rows = page_and_report("main1m/report_espo")
+    for row in rows:
+        prefix = f"| {row['env']} | `{row['algo']}` | {row['n_seeds']} |"
+        (line,) = [line for line in page if line.startswith(prefix)]
+        assert return_cell(row) in line, line
+        diag = diagnostics[(row["env"], row["algo"])]
+        kept = float(diag["kept_fraction_mean"])
+        steps = float(diag["early_stop_step_mean"])
+        assert f"| {steps:.2f} | {'1' if kept == 1 else f'{kept:.4f}'} |" in line, line
+        high_log, low_log = (float(diag[f"log_ratio_{k}_after_mean"]) for k in ("max", "min"))
+        assert f"| {high_log:.3f} / {low_log:.3f} |" in line, line
+    assert sorted((row["env"], row["algo"]) for row in rows) == [
+        (env, algo) for env in ("HalfCheetah-v5", "Walker2d-v5") for algo in ("espo", "sd_espo")
+    ]
     assert {row["n_seeds"] for row in rows} == {"5"}

@@ -1079,3 +1079,24 @@ def test_the_full_batch_espo_table_on_the_results_page_is_the_committed_report()
         (env, algo) for env in ("HalfCheetah-v5", "Walker2d-v5") for algo in ("espo", "sd_espo")
     ]
     assert {row["n_seeds"] for row in rows} == {"5"}
+
+
+def test_the_baseline_table_on_the_results_page_is_the_committed_report():
+    """Each row of the page's baseline-check table: the report's return and its seeds' returns."""
+    page, _, rows = page_and_report("main1m/report_baseline")
+    names = {"ppo": "the recipe, `ppo`", "single_file_ppo": "single file, `single_file_ppo`"}
+    runs = read_csv(DOCS_RESULTS / "main1m" / "report_baseline" / "runs.csv")
+    for row in rows:
+        prefix = f"| {row['env']} | {names[row['algo']]} | {row['n_seeds']} |"
+        (line,) = [line for line in page if line.startswith(prefix)]
+        assert return_cell(row) in line, line
+        seeds = sorted(
+            (int(run["seed"]), float(run["final_return"]))
+            for run in runs
+            if (run["env"], run["algo"]) == (row["env"], row["algo"])
+        )
+        assert [seed for seed, _ in seeds] == list(range(5)), seeds
+        assert f"| {', '.join(f'{value:,.0f}' for _, value in seeds)} |" in line, line
+    assert sorted((row["env"], row["algo"]) for row in rows) == [
+        (env, algo) for env in ("HalfCheetah-v5", "Walker2d-v5") for algo in names
+    ]

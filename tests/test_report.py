@@ -1100,3 +1100,17 @@ def test_the_baseline_table_on_the_results_page_is_the_committed_report():
     assert sorted((row["env"], row["algo"]) for row in rows) == [
         (env, algo) for env in ("HalfCheetah-v5", "Walker2d-v5") for algo in names
     ]
+
+
+def test_the_dmc_table_on_the_results_page_is_the_committed_report():
+    """Each row of the page's walker-walk table: the DMC report's return and kept fraction."""
+    page, diagnostics, rows = page_and_report("dmc1m/report")
+    for row in rows:
+        prefix = f"| {row['env']} | `{row['algo']}` | {row['n_seeds']} |"
+        (line,) = [line for line in page if line.startswith(prefix)]
+        mean, low, high = (float(row[k]) for k in ("mean", "ci_low", "ci_high"))
+        assert f"| {mean:,.1f} [{low:,.1f}, {high:,.1f}] | {float(row['eval_mean']):,.1f} |" in line
+        kept = float(diagnostics[(row["env"], row["algo"])]["kept_fraction_mean"])
+        assert f"| {'1' if kept == 1 else f'{kept:.4f}'} |" in line, line
+    assert sorted(row["algo"] for row in rows) == ["ppo", "sd_ppo"]
+    assert {row["n_seeds"] for row in rows} == {"5"}

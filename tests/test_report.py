@@ -1009,10 +1009,16 @@ def test_the_per_task_probabilities_on_the_results_page_are_the_committed_report
     assert checked == 10
 
 
-def return_cell(row: dict[str, str]) -> str:
+def return_cell(row: dict[str, str], digits: int = 0) -> str:
     """A report row's final return as the page's tables write it: mean [95% CI]."""
     mean, low, high = (float(row[k]) for k in ("mean", "ci_low", "ci_high"))
-    return f"| {mean:,.0f} [{low:,.0f}, {high:,.0f}] |"
+    return f"| {mean:,.{digits}f} [{low:,.{digits}f}, {high:,.{digits}f}] |"
+
+
+def kept_cell(diagnostics_row: dict[str, str], digits: int) -> str:
+    """A report's mean kept fraction as the page's tables write it: 1 when nothing was dropped."""
+    kept = float(diagnostics_row["kept_fraction_mean"])
+    return f"| {'1' if kept == 1 else f'{kept:.{digits}f}'} |"
 
 
 def page_and_report(
@@ -1054,8 +1060,7 @@ def test_the_trpo_table_on_the_results_page_is_the_committed_report():
         (line,) = [line for line in page if line.startswith(prefix)]
         assert return_cell(row) in line, line
         diag = diagnostics[(row["env"], row["algo"])]
-        kept = float(diag["kept_fraction_mean"])
-        assert f"| {'1' if kept == 1 else f'{kept:.3f}'} |" in line, line
+        assert kept_cell(diag, 3) in line, line
         high_log, low_log = (float(diag[f"log_ratio_{k}_mean"]) for k in ("max", "min"))
         assert f"| {high_log:.3f} / {low_log:.3f} |" in line, line
     assert len(rows) == 8  # trpo and sd_trpo at two thresholds, on each task
@@ -1070,9 +1075,8 @@ def test_the_full_batch_espo_table_on_the_results_page_is_the_committed_report()
         (line,) = [line for line in page if line.startswith(prefix)]
         assert return_cell(row) in line, line
         diag = diagnostics[(row["env"], row["algo"])]
-        kept = float(diag["kept_fraction_mean"])
         steps = float(diag["early_stop_step_mean"])
-        assert f"| {steps:.2f} | {'1' if kept == 1 else f'{kept:.4f}'} |" in line, line
+        assert f"| {steps:.2f} {kept_cell(diag, 4)}" in line, line
         high_log, low_log = (float(diag[f"log_ratio_{k}_after_mean"]) for k in ("max", "min"))
         assert f"| {high_log:.3f} / {low_log:.3f} |" in line, line
     assert sorted((row["env"], row["algo"]) for row in rows) == [
@@ -1108,9 +1112,7 @@ def test_the_dmc_table_on_the_results_page_is_the_committed_report():
     for row in rows:
         prefix = f"| {row['env']} | `{row['algo']}` | {row['n_seeds']} |"
         (line,) = [line for line in page if line.startswith(prefix)]
-        mean, low, high = (float(row[k]) for k in ("mean", "ci_low", "ci_high"))
-        assert f"| {mean:,.1f} [{low:,.1f}, {high:,.1f}] | {float(row['eval_mean']):,.1f} |" in line
-        kept = float(diagnostics[(row["env"], row["algo"])]["kept_fraction_mean"])
-        assert f"| {'1' if kept == 1 else f'{kept:.4f}'} |" in line, line
+        assert f"{return_cell(row, 1)} {float(row['eval_mean']):,.1f} |" in line, line
+        assert kept_cell(diagnostics[(row["env"], row["algo"])], 4) in line, line
     assert sorted(row["algo"] for row in rows) == ["ppo", "sd_ppo"]
     assert {row["n_seeds"] for row in rows} == {"5"}

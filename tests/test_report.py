@@ -1016,9 +1016,17 @@ def return_cell(row: dict[str, str], digits: int = 0) -> str:
 
 
 def kept_cell(diagnostics_row: dict[str, str], digits: int) -> str:
-    """A report's mean kept fraction as the page's tables write it: 1 when nothing was dropped."""
+    """A report's mean kept fraction as the page's tables write it.
+
+    1 when nothing was dropped; above 0.999 as 1 minus the dropped share (``1 − 9.9e-4``).
+    """
     kept = float(diagnostics_row["kept_fraction_mean"])
-    return f"| {'1' if kept == 1 else f'{kept:.{digits}f}'} |"
+    if kept == 1:
+        return "| 1 |"
+    if kept > 0.999:
+        mantissa, exponent = f"{1 - kept:.1e}".split("e")
+        return f"| 1 − {mantissa}e{int(exponent)} |"
+    return f"| {kept:.{digits}f} |"
 
 
 def page_and_report(
@@ -1116,3 +1124,26 @@ def test_the_dmc_table_on_the_results_page_is_the_committed_report():
         assert kept_cell(diagnostics[(row["env"], row["algo"])], 4) in line, line
     assert sorted(row["algo"] for row in rows) == ["ppo", "sd_ppo"]
     assert {row["n_seeds"] for row in rows} == {"5"}
+
+
+def test_the_delta_table_on_the_results_page_is_the_committed_report():
+    """Each row of the page's delta table: the report's return, seeds and kept fraction."""
+    page, diagnostics, rows = page_and_report("main1m/report_delta")
+    runs = read_csv(DOCS_RESULTS / "main1m" / "report_delta" / "runs.csv")
+    for row in rows:
+        algo, _, delta = row["algo"].rstrip("]").partition("[delta=")
+        prefix = f"| {row['env']} | `{algo}` | {delta or 'none'} | {row['n_seeds']} |"
+        (line,) = [line for line in page if line.startswith(prefix)]
+        assert return_cell(row) in line, line
+        seeds = sorted(
+            (int(run["seed"]), float(run["final_return"]))
+            for run in runs
+            if (run["env"], run["algo"]) == (row["env"], row["algo"])
+        )
+        assert [seed for seed, _ in seeds] == list(range(int(row["n_seeds"]))), seeds
+        assert f"| {', '.join(f'{value:,.0f}' for _, value in seeds)} |" in line, line
+        assert kept_cell(diagnostics[(row["env"], row["algo"])], 4) in line, line
+    assert sorted(row["algo"] for row in rows) == [
+        "ppo",
+        *(f"sd_ppo[delta={delta}]" for delta in ("0.1", "0.25", "0.5", "1.0")),
+    ]

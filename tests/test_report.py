@@ -1029,6 +1029,17 @@ def kept_cell(diagnostics_row: dict[str, str], digits: int) -> str:
     return f"| {kept:.{digits}f} |"
 
 
+def seeds_cell(runs: list[dict[str, str]], row: dict[str, str]) -> str:
+    """A report row's seeds' final returns as the page's tables write them, seed 0 first."""
+    seeds = sorted(
+        (int(run["seed"]), float(run["final_return"]))
+        for run in runs
+        if (run["env"], run["algo"]) == (row["env"], row["algo"])
+    )
+    assert [seed for seed, _ in seeds] == list(range(int(row["n_seeds"]))), seeds
+    return f"| {', '.join(f'{value:,.0f}' for _, value in seeds)} |"
+
+
 def page_and_report(
     name: str,
 ) -> tuple[list[str], dict[tuple[str, str], dict[str, str]], list[dict[str, str]]]:
@@ -1102,16 +1113,11 @@ def test_the_baseline_table_on_the_results_page_is_the_committed_report():
         prefix = f"| {row['env']} | {names[row['algo']]} | {row['n_seeds']} |"
         (line,) = [line for line in page if line.startswith(prefix)]
         assert return_cell(row) in line, line
-        seeds = sorted(
-            (int(run["seed"]), float(run["final_return"]))
-            for run in runs
-            if (run["env"], run["algo"]) == (row["env"], row["algo"])
-        )
-        assert [seed for seed, _ in seeds] == list(range(5)), seeds
-        assert f"| {', '.join(f'{value:,.0f}' for _, value in seeds)} |" in line, line
+        assert seeds_cell(runs, row) in line, line
     assert sorted((row["env"], row["algo"]) for row in rows) == [
         (env, algo) for env in ("HalfCheetah-v5", "Walker2d-v5") for algo in names
     ]
+    assert {row["n_seeds"] for row in rows} == {"5"}
 
 
 def test_the_dmc_table_on_the_results_page_is_the_committed_report():
@@ -1135,15 +1141,31 @@ def test_the_delta_table_on_the_results_page_is_the_committed_report():
         prefix = f"| {row['env']} | `{algo}` | {delta or 'none'} | {row['n_seeds']} |"
         (line,) = [line for line in page if line.startswith(prefix)]
         assert return_cell(row) in line, line
-        seeds = sorted(
-            (int(run["seed"]), float(run["final_return"]))
-            for run in runs
-            if (run["env"], run["algo"]) == (row["env"], row["algo"])
-        )
-        assert [seed for seed, _ in seeds] == list(range(int(row["n_seeds"]))), seeds
-        assert f"| {', '.join(f'{value:,.0f}' for _, value in seeds)} |" in line, line
+        assert seeds_cell(runs, row) in line, line
         assert kept_cell(diagnostics[(row["env"], row["algo"])], 4) in line, line
     assert sorted(row["algo"] for row in rows) == [
         "ppo",
         *(f"sd_ppo[delta={delta}]" for delta in ("0.1", "0.25", "0.5", "1.0")),
     ]
+
+
+def test_the_one_sided_table_on_the_results_page_is_the_committed_report():
+    """Each row of the page's one-sided table: return, seeds, kept fraction and variance."""
+    page, diagnostics, rows = page_and_report("main1m/report_ablation")
+    runs = read_csv(DOCS_RESULTS / "main1m" / "report_ablation" / "runs.csv")
+    for row in rows:
+        algo, _, side = row["algo"].rstrip("]").partition("[side=")
+        dropout = (
+            "none" if algo == "espo_mb" else side
+        )  # espo_mb's config names a side it never uses
+        prefix = f"| {row['env']} | `{algo}` | {dropout} | {row['n_seeds']} |"
+        (line,) = [line for line in page if line.startswith(prefix)]
+        assert return_cell(row) in line, line
+        assert seeds_cell(runs, row) in line, line
+        diag = diagnostics[(row["env"], row["algo"])]
+        assert f"{kept_cell(diag, 4)} {float(diag['surrogate_variance_mean']):.3f} |" in line, line
+    assert sorted(row["algo"] for row in rows) == [
+        "espo_mb[side=both]",
+        *(f"sd_espo_mb[side={side}]" for side in ("both", "left", "right")),
+    ]
+    assert {row["n_seeds"] for row in rows} == {"5"}

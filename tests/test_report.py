@@ -1155,9 +1155,8 @@ def test_the_one_sided_table_on_the_results_page_is_the_committed_report():
     runs = read_csv(DOCS_RESULTS / "main1m" / "report_ablation" / "runs.csv")
     for row in rows:
         algo, _, side = row["algo"].rstrip("]").partition("[side=")
-        dropout = (
-            "none" if algo == "espo_mb" else side
-        )  # espo_mb's config names a side it never uses
+        # espo_mb's config names a side, but espo_mb has no mask: the page says "none"
+        dropout = "none" if algo == "espo_mb" else side
         prefix = f"| {row['env']} | `{algo}` | {dropout} | {row['n_seeds']} |"
         (line,) = [line for line in page if line.startswith(prefix)]
         assert return_cell(row) in line, line

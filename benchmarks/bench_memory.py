@@ -9,7 +9,7 @@ Each run is the recipe's own command (``python recipes/train.py ...``, evaluatio
 as configured) in a fresh process, its run directory a temporary one. The child's resident set
 size is read from ``/proc/<pid>/status`` every ``--interval`` seconds; the table gives the peak
 (``VmHWM``, the kernel's high-water mark, read at the last sample), the RSS after the first and
-the last tenth of the run, and the wall time. Targets (issue 4): under 2 GB for 1M MuJoCo frames.
+the last tenth of the run, and the wall time. Target: under 2 GB for 1M MuJoCo frames.
 """
 
 from __future__ import annotations

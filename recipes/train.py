@@ -289,7 +289,8 @@ def run_epochs(
     ESPO (``stopper``): after each step the ratio deviation on the minibatch just trained on is
     measured, and the step at which it first reaches ``delta_es`` ends every epoch.
     ``after_step``: the minibatch's ratio statistics after the step, over the samples that the
-    step kept (its dropout mask, computed before the step), as SPEC section 5 defines the range.
+    step kept (its dropout mask, computed before the step), as the paper's ratio-range figure (Section 5.3)
+    takes the range.
 
     Returns:
         The loss outputs of every step, and their after-step ratio statistics (empty without

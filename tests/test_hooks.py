@@ -1,4 +1,4 @@
-"""ESPO's early stop on the ratio deviation (SPEC section 3): scripted, plain loop, TorchRL Trainer."""
+"""ESPO's early stop on the ratio deviation (the paper's eq. ``obj_espo``, Algorithm 1): scripted, plain loop, TorchRL Trainer."""
 
 from __future__ import annotations
 

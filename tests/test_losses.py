@@ -1,4 +1,4 @@
-"""SD-PPO and SD-ESPO against the SPEC section 2 equations written out by hand, and against TorchRL."""
+"""SD-PPO and SD-ESPO against the paper's Section 4.3 equations written out by hand, and against TorchRL."""
 
 from __future__ import annotations
 
@@ -84,7 +84,7 @@ def test_sd_ppo_matches_hand_equations(distribution, side):
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w)
 
-    # diagnostics (SPEC section 5)
+    # diagnostics (the statistics of the paper's Section 5.3)
     r = ratio.detach()
     kept_gain = gain.detach()[keep]
     torch.testing.assert_close(out["kept_fraction"], keep.float().mean())
@@ -522,7 +522,7 @@ def test_the_minibatch_keys_are_all_a_minibatch_step_reads(make_loss, with_mask)
     assert set(full_out.keys()) == set(stored_out.keys())
     for key, value in full_out.items():
         assert torch.equal(value, stored_out[key]), key
-    # and against what SPEC section 2 says a step reads: observation, action, stored log-prob,
+    # and against what the paper's eqs. ``obj_cd_ppo`` and ``obj_cd_espo`` say a step reads: observation, action, stored log-prob,
     # advantage, value target, and the optional precomputed mask; nothing else
     assert set(minibatch_keys(loss)) == {
         "observation",

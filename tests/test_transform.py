@@ -96,7 +96,7 @@ def test_transform_mask_is_the_losses_mask(name, distribution):
 
 
 def test_transform_mask_for_sd_trpo_is_the_mask_update_actor_uses(distribution):
-    """SPEC 1 and 4: the SD-TRPO mask is ``KL(pi_old || pi_full) < rho``, pi_full the full step.
+    """Eq. ``kl_based_dropout_indicator``: the SD-TRPO mask is ``KL(pi_old || pi_full) < rho``, pi_full the full step.
 
     A mask computed elsewhere in the pipeline (this transform) is used as is by
     ``update_actor``, so it must be that mask; otherwise SD-TRPO silently changes (on freshly
@@ -107,7 +107,7 @@ def test_transform_mask_for_sd_trpo_is_the_mask_update_actor_uses(distribution):
     start = make_actor(distribution)
     batch = make_sampled_batch(start, n=64, log_prob_noise=0.0)  # fresh data: r = 1
 
-    # the SPEC 4 mask by hand: per-sample KL between pi_old and plain TRPO's full step
+    # the paper's KL mask by hand: per-sample KL between pi_old and plain TRPO's full step
     full = copy.deepcopy(start)
     plain_info = SDTRPOLoss(full, make_critic(), rho=None, max_kl=max_kl).update_actor(batch)
     assert int(plain_info["line_search_steps"]) == 1  # the accepted point is the full step

@@ -1,4 +1,4 @@
-"""TRPO and SD-TRPO (SPEC section 4): the natural-gradient pieces and ``SDTRPOLoss``.
+"""TRPO and SD-TRPO (the paper's Section 4.3): the natural-gradient pieces and ``SDTRPOLoss``.
 
 Every expected value is computed here by hand from the equations, with torch on small tensors.
 """
@@ -265,7 +265,7 @@ def test_plain_trpo_step_matches_exact_natural_gradient():
 
 
 def test_sd_trpo_step_matches_exact_masked_natural_gradient():
-    """SPEC 4: full step, per-sample KL to the trial policy, mask KL_i < rho, masked step."""
+    """Eq. ``kl_based_dropout_indicator``: full step, per-sample KL to the trial policy, mask KL_i < rho, masked step."""
     net, actor, critic, data = tiny_setup()
     hand = HandTRPO(net, data)
     trial = hand.theta0 + hand.step(MAX_KL)
@@ -300,7 +300,7 @@ def hand_surrogate_at(hand, theta, mask=None):
 
 
 def test_line_search_backtracks_to_the_first_point_inside_the_bound():
-    """SPEC 4: trial k is theta0 + c^k s; the first with mean KL <= tol * max_kl that improves."""
+    """TRPO's line search (eq. ``obj_trpo``): trial k is theta0 + c^k s; the first with mean KL <= tol * max_kl that improves."""
     net, actor, critic, data = tiny_setup()
     hand = HandTRPO(net, data)
     step = hand.step(MAX_KL)

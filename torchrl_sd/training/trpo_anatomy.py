@@ -4,7 +4,7 @@
 
 From a run's last checkpoint (its policy, critic and environment state), each batch is taken
 as the run would have collected it next, with its GAE advantages, and the two updates of
-SPEC section 4 are made from the same parameters and undone: TRPO's step on every sample, and
+the paper's Section 4.3 (eqs. ``obj_trpo`` and ``obj_cd_trpo``) are made from the same parameters and undone: TRPO's step on every sample, and
 SD-TRPO's step on the samples its mask keeps (``KL_i < rho`` after TRPO's step). What one
 SD-TRPO update gives up shows in the surrogate over *all* the samples, which the masked step
 does not optimise. Printed as one JSON object per run (``--out`` writes them to a file).

@@ -20,7 +20,7 @@ extensions = [
 
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 # the report folders under results/ hold data and their own notes, not pages
-exclude_patterns = ["_build", "results/**/*.md"]
+exclude_patterns = ["_build", "results/*.md", "results/**/*.md"]
 
 # Google-style docstrings (Args:, Keyword Args:, Returns:, Examples:)
 napoleon_google_docstring = True

@@ -21,6 +21,7 @@ import resource
 import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,18 +45,30 @@ from torchrl_sd.training.builders import (
     make_replay_buffer,
     minibatch_keys,
 )
+from torchrl_sd.training.checkpoint import (
+    arrays_to_tensors,
+    identity_differences,
+    load_checkpoint,
+    run_identity,
+    save_checkpoint,
+    tensors_to_arrays,
+)
 from torchrl_sd.training.collectors import SimulatorCollector
 from torchrl_sd.training.envs import make_env
 from torchrl_sd.training.run_files import (
     CHECKPOINT_FILE,
-    CONFIG_FILE,
     METRIC_COLUMNS,
+    METRICS_FILE,
     SUMMARY_FILE,
     MetricsWriter,
-    atomic_torch_save,
+    RunDirError,
+    RunLock,
     git_commit,
     machine_description,
+    metrics_prefix,
     read_summary,
+    remove_stale_temporaries,
+    write_config,
     write_summary,
 )
 from torchrl_sd.training.validation import ConfigError, resolve_device, validate_config
@@ -101,7 +114,49 @@ def mean_of(outputs: list[TensorDict]) -> dict[str, float]:
     return {key: value for (key, _), value in zip(scalars, values, strict=True)}
 
 
-def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
+@dataclass
+class Resume:
+    """What a run resumes from: its checkpoint and the ``metrics.csv`` lines it was written after."""
+
+    state: dict[str, Any]
+    metrics_lines: list[bytes]
+
+
+def config_identity(cfg: DictConfig) -> dict[str, Any]:
+    """The run's identity (:func:`~torchrl_sd.training.checkpoint.run_identity`) from ``cfg``."""
+    return run_identity(OmegaConf.to_container(cfg, resolve=True))
+
+
+def checked_resume(cfg: DictConfig, run_dir: Path) -> Resume | None:
+    """The checkpoint of ``run_dir`` to resume, checked against ``cfg`` and ``metrics.csv``.
+
+    Raises:
+        RunDirError: the checkpoint does not load as plain data, changed, is of another run
+            (the message lists the fields that differ) or does not match ``metrics.csv``.
+    """
+    path = run_dir / CHECKPOINT_FILE
+    if not path.exists():
+        return None
+    state = load_checkpoint(path)
+    saved, current = state["identity"], config_identity(cfg)
+    if saved["config_sha256"] != current["config_sha256"]:
+        differences = identity_differences(saved, current)
+        shown = "; ".join(differences[:4]) + ("; ..." if len(differences) > 4 else "")
+        raise RunDirError(
+            f"{run_dir} holds a run of another configuration ({shown}; the run's is in "
+            f"config.yaml). Rerun with its settings to resume it, or start afresh with "
+            f"resume=false (which deletes its checkpoint and metrics)."
+        )
+    lines, note = metrics_prefix(
+        run_dir / METRICS_FILE, state["iteration"], state["frames"], state["metrics_sha256"]
+    )
+    if note:
+        print(note, file=sys.stderr)
+    return Resume(state, lines)
+
+
+def train(cfg: DictConfig, run_dir: Path, resume: Resume | None = None) -> dict[str, Any]:
+    """Train ``cfg`` in ``run_dir``, from scratch or from ``resume`` (see :func:`checked_resume`)."""
     algo = cfg.algo
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -130,15 +185,23 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
 
     iteration, frames, wall_time = 0, 0, 0.0
     checkpoint_path = run_dir / CHECKPOINT_FILE
-    if cfg.resume and checkpoint_path.exists():
-        state = torch.load(checkpoint_path, weights_only=False)
-        loss.load_state_dict(state["loss"])
-        optimizer.load_state_dict(state["optimizer"])
-        env.set_state(state["env"])
+    identity = config_identity(cfg)
+    if resume is not None:
+        state = resume.state
+        try:
+            loss.load_state_dict(state["loss"])
+            optimizer.load_state_dict(state["optimizer"])
+            env.set_state(tensors_to_arrays(state["env"]))
+        except (KeyError, ValueError, RuntimeError, TypeError) as error:
+            first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
+            raise RunDirError(
+                f"{checkpoint_path} does not fit this configuration's networks or environment "
+                f"({first_line[:200]}); start afresh with resume=false."
+            ) from None
         torch.set_rng_state(state["torch_rng"])
         iteration, frames, wall_time = state["iteration"], state["frames"], state["wall_time"]
         print(f"resuming {run_dir} from iteration {iteration} ({frames} frames)", file=sys.stderr)
-    metrics = MetricsWriter(run_dir, keep_iterations=iteration if iteration else None)
+    metrics = MetricsWriter(run_dir, resume.metrics_lines if resume is not None else None)
 
     # whole batches only: the budget is rounded down, and the last batch is the final iteration
     final_frames = (cfg.total_frames // algo.frames_per_batch) * algo.frames_per_batch
@@ -216,14 +279,16 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
             if value is not None and key not in ("iteration", "frames"):
                 logger.log_scalar(key, value, step=frames)
         if iteration % cfg.checkpoint.interval_iterations == 0 or frames >= final_frames:
-            atomic_torch_save(
+            save_checkpoint(
                 {
+                    "identity": identity,
                     "iteration": iteration,
                     "frames": frames,
                     "wall_time": row["wall_time"],
+                    "metrics_sha256": metrics.sha256(),
                     "loss": loss.state_dict(),
                     "optimizer": optimizer.state_dict(),
-                    "env": env.get_state(),
+                    "env": arrays_to_tensors(env.get_state()),
                     "torch_rng": torch.get_rng_state(),
                 },
                 checkpoint_path,
@@ -384,37 +449,97 @@ OmegaConf.register_new_resolver("slug", lambda name: re.sub(r"[^A-Za-z0-9._-]+",
 OmegaConf.register_new_resolver("sweep_subdir", sweep_subdir)
 
 
+def read_summary_or_warn(run_dir: Path) -> dict[str, Any] | None:
+    """``summary.json``, or ``None`` when there is none or it is unreadable (said on stderr)."""
+    try:
+        summary = read_summary(run_dir)
+        if summary is None or isinstance(summary, dict) and isinstance(summary.get("status"), str):
+            return summary
+        problem = "it is not a summary"
+    except ValueError as error:  # JSON or UTF-8 that does not decode: a cut-off write
+        problem = str(error)[:100]
+    print(
+        f"{run_dir / SUMMARY_FILE} is unreadable ({problem}); the run resumes and writes it again",
+        file=sys.stderr,
+    )
+    return None
+
+
+def run(cfg: DictConfig, run_dir: Path) -> None:
+    """Check ``cfg``, take the run directory's lock, resume or start the run, write its summary.
+
+    Raises:
+        ConfigError: a bad configuration value, before anything is built.
+        RunDirError: the directory is in use, or cannot be resumed as it is.
+        OSError: a file could not be read or written (what was written before is intact).
+    """
+    try:
+        validate_config(cfg)
+    except ConfigError:
+        discard_if_fresh(run_dir)
+        raise
+    with RunLock(run_dir):
+        remove_stale_temporaries(run_dir)
+        summary = read_summary_or_warn(run_dir)
+        if cfg.resume and summary is not None and summary["status"] == "completed":
+            print(f"{run_dir} already completed; nothing to do", file=sys.stderr)
+            return
+        resume = checked_resume(cfg, run_dir) if cfg.resume else None
+        if not cfg.resume:
+            # starting over: nothing of the previous run may outlive it in this directory
+            for stale in (run_dir / SUMMARY_FILE, run_dir / CHECKPOINT_FILE):
+                stale.unlink(missing_ok=True)
+        write_config(run_dir, OmegaConf.to_yaml(cfg, resolve=True))
+        identity = {"algo": cfg.algo.name, "env": cfg.env.name, "seed": cfg.seed}
+        # provenance for the results: the code's commit and the machine of the run's last segment
+        identity |= {"code": git_commit(Path(__file__).parent), "machine": machine_description()}
+        try:
+            result = train(cfg, run_dir, resume)
+        except Exception as error:
+            failed = {"status": "failed", **identity, "error": f"{type(error).__name__}: {error}"}
+            try:
+                write_summary(run_dir, failed)
+            except OSError:
+                pass  # a full or read-only disk: the error being raised is the one to report
+            raise
+        write_summary(
+            run_dir, {"status": "completed", **identity, **result, **final_summary(run_dir)}
+        )
+
+
+def os_error_line(error: OSError, run_dir: Path) -> str:
+    """The one line of an OS error: what failed, and that the directory is still resumable."""
+    return (
+        f"{error} (run directory {run_dir}). What was written before is intact: fix the cause "
+        "and run the same command again to resume."
+    )
+
+
+def run_reporting_errors(cfg: DictConfig, run_dir: Path, *, multirun: bool = False) -> int:
+    """:func:`run`, with a bad value, an unusable directory or an OS error as one ``error:`` line.
+
+    Returns:
+        The exit status: 0, or 2 after the ``error:`` line (in a sweep the error is raised
+        instead, so that Hydra marks the job failed, runs the others and exits 1 at the end).
+    """
+    try:
+        run(cfg, run_dir)
+    except (ConfigError, RunDirError, OSError) as error:
+        message = os_error_line(error, run_dir) if isinstance(error, OSError) else error
+        print(f"error: {message}", file=sys.stderr)
+        if multirun:
+            raise
+        return 2
+    return 0
+
+
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    try:
-        validate_config(cfg)
-    except ConfigError as error:
-        discard_if_fresh(run_dir)
-        print(f"error: {error}", file=sys.stderr)
-        if HydraConfig.get().mode == RunMode.MULTIRUN:
-            raise  # Hydra marks this job failed, runs the others and exits 1 at the end
-        sys.exit(2)
-    summary = read_summary(run_dir)
-    if cfg.resume and summary is not None and summary["status"] == "completed":
-        print(f"{run_dir} already completed; nothing to do", file=sys.stderr)
-        return
-    if not cfg.resume:
-        # starting over: nothing of the previous run may outlive it in this directory
-        for stale in (run_dir / SUMMARY_FILE, run_dir / CHECKPOINT_FILE):
-            stale.unlink(missing_ok=True)
-    OmegaConf.save(cfg, run_dir / CONFIG_FILE, resolve=True)
-    identity = {"algo": cfg.algo.name, "env": cfg.env.name, "seed": cfg.seed}
-    # provenance for the results: the code's commit and the machine of the run's last segment
-    identity |= {"code": git_commit(Path(__file__).parent), "machine": machine_description()}
-    try:
-        result = train(cfg, run_dir)
-    except Exception as error:
-        write_summary(
-            run_dir, {"status": "failed", **identity, "error": f"{type(error).__name__}: {error}"}
-        )
-        raise
-    write_summary(run_dir, {"status": "completed", **identity, **result, **final_summary(run_dir)})
+    multirun = HydraConfig.get().mode == RunMode.MULTIRUN
+    status = run_reporting_errors(cfg, run_dir, multirun=multirun)
+    if status:
+        sys.exit(status)
 
 
 if __name__ == "__main__":

@@ -133,6 +133,7 @@ def analyse_run(run_dir: Path, *, batches: int = 4, rho: float | None = None) ->
     """
     from torchrl_sd.training.agents import make_agent
     from torchrl_sd.training.builders import make_advantage
+    from torchrl_sd.training.checkpoint import load_checkpoint, tensors_to_arrays
     from torchrl_sd.training.collectors import SimulatorCollector
     from torchrl_sd.training.envs import make_env
     from torchrl_sd.training.run_files import (
@@ -149,11 +150,11 @@ def analyse_run(run_dir: Path, *, batches: int = 4, rho: float | None = None) ->
     if not rho > 0:
         raise ValueError(f"rho must be positive, got {rho}.")
     checkpoint_path = run_dir / CHECKPOINT_FILE
-    state = torch.load(checkpoint_path, weights_only=False)
+    state = load_checkpoint(checkpoint_path)
     env = make_env(
         cfg.env.family, cfg.env.name, seed=cfg.seed, num_envs=cfg.num_envs, gamma=algo.gamma
     )
-    env.set_state(state["env"])
+    env.set_state(tensors_to_arrays(state["env"]))
     torch.set_rng_state(state["torch_rng"])
     actor, critic = make_agent(env, share_torso=False)
     # the update's settings from the run's config, with SD-TRPO's threshold set (a TRPO run's is

@@ -3,13 +3,15 @@
 A simulator is one environment instance: ``reset() -> obs``, ``step(action) -> (obs, reward,
 terminated, truncated)``, and ``get_state()``/``set_state()`` that capture *everything* the next
 steps depend on (physics, RNG, time limit, frame buffers), so a run resumed from a checkpoint
-continues exactly where it was killed.
+continues exactly where it was killed. The state is plain data (NumPy arrays, numbers, strings,
+bytes, lists and dicts), never a pickled object: a checkpoint holding it loads without running
+code (:mod:`torchrl_sd.training.checkpoint`).
 """
 
 from __future__ import annotations
 
 import copy
-import pickle
+from collections import deque
 from typing import Any, Protocol
 
 import numpy as np
@@ -133,19 +135,22 @@ class GymnasiumSimulator:
             "seed": self._seed,
             "np_random": copy.deepcopy(unwrapped.np_random.bit_generator.state),
             "wrappers": [
-                {name: copy.deepcopy(getattr(wrapper, name)) for name in attributes}
+                {name: _plain_copy(getattr(wrapper, name)) for name in attributes}
                 for wrapper, attributes in self._wrapper_attributes()
             ],
         }
         if hasattr(unwrapped, "ale"):
-            state["ale"] = pickle.dumps(unwrapped.ale.cloneState(include_rng=True))
+            state["ale"] = unwrapped.ale.cloneState(include_rng=True).serialize()
         elif hasattr(unwrapped, "data"):
             spec = mujoco.mjtState.mjSTATE_INTEGRATION
             physics = np.empty(mujoco.mj_stateSize(unwrapped.model, spec))
             mujoco.mj_getState(unwrapped.model, unwrapped.data, physics, spec)
             state["mujoco"] = physics
         else:
-            state["unwrapped"] = pickle.dumps(unwrapped)
+            raise TypeError(
+                f"{type(unwrapped).__qualname__} is neither a MuJoCo nor an ALE environment: "
+                "GymnasiumSimulator cannot save its state as plain data."
+            )
         return state
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -156,15 +161,19 @@ class GymnasiumSimulator:
         unwrapped.np_random.bit_generator.state = state["np_random"]
         for wrapper, attributes in zip(self._wrappers(), state["wrappers"], strict=True):
             for name, value in attributes.items():
+                current = getattr(wrapper, name)
+                if isinstance(current, deque):  # saved as a list
+                    value = deque(copy.deepcopy(value), maxlen=current.maxlen)
                 setattr(wrapper, name, copy.deepcopy(value))
         if "ale" in state:
-            unwrapped.ale.restoreState(pickle.loads(state["ale"]))
-        elif "mujoco" in state:
-            spec = mujoco.mjtState.mjSTATE_INTEGRATION
-            mujoco.mj_setState(unwrapped.model, unwrapped.data, state["mujoco"], spec)
-            mujoco.mj_forward(unwrapped.model, unwrapped.data)
+            from ale_py import ALEState
+
+            unwrapped.ale.restoreState(ALEState(bytes(state["ale"])))
         else:
-            self.env.unwrapped.__dict__.update(pickle.loads(state["unwrapped"]).__dict__)
+            spec = mujoco.mjtState.mjSTATE_INTEGRATION
+            physics = np.asarray(state["mujoco"], dtype=np.float64)
+            mujoco.mj_setState(unwrapped.model, unwrapped.data, physics, spec)
+            mujoco.mj_forward(unwrapped.model, unwrapped.data)
 
     def _wrapper_attributes(self) -> list[tuple[Any, tuple[str, ...]]]:
         """Each wrapper with its state attributes; ``TypeError`` for a wrapper not known."""
@@ -230,8 +239,45 @@ class DMControlSimulator:
             last and not terminated,
         )
 
-    def get_state(self) -> bytes:
-        return pickle.dumps(self.env)
+    def get_state(self) -> dict[str, Any]:
+        import mujoco
 
-    def set_state(self, state: bytes) -> None:
-        self.env = pickle.loads(state)
+        physics = self.env.physics
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        task = self.env.task
+        return {
+            "physics": physics.get_state(sig=spec),
+            "step_count": int(self.env._step_count),
+            "reset_next_step": bool(self.env._reset_next_step),
+            "random": list(task.random.get_state(legacy=True)),
+            # what a task measures at the start of an episode (e.g. the dog's stand height)
+            "task": {
+                name: _plain_copy(value)
+                for name, value in vars(task).items()
+                if isinstance(value, (bool, int, float, np.generic, np.ndarray))
+            },
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        import mujoco
+
+        physics = self.env.physics
+        physics.set_state(
+            np.asarray(state["physics"], dtype=np.float64), sig=mujoco.mjtState.mjSTATE_INTEGRATION
+        )
+        physics.forward()
+        self.env._step_count = int(state["step_count"])
+        self.env._reset_next_step = bool(state["reset_next_step"])
+        name, key, position, has_gauss, cached_gaussian = state["random"]
+        self.env.task.random.set_state(
+            (str(name), np.asarray(key, dtype=np.uint32), position, has_gauss, cached_gaussian)
+        )
+        for name, value in state["task"].items():
+            setattr(self.env.task, name, copy.deepcopy(value))
+
+
+def _plain_copy(value: Any) -> Any:
+    """A deep copy of ``value`` with deques as lists: plain data for a checkpoint."""
+    if isinstance(value, deque):
+        return [copy.deepcopy(item) for item in value]
+    return copy.deepcopy(value)

@@ -2,14 +2,17 @@
 
 :func:`validate_config` takes any mapping with attribute access (an OmegaConf ``DictConfig`` from
 the recipes, or a ``types.SimpleNamespace``), runs before any environment is built and raises
-:class:`ConfigError` with one line naming the offending value.
+:class:`ConfigError` with one line naming the offending value. The bounds of the numeric
+fields are declared once, in :data:`BOUNDS`.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 import shutil
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -17,9 +20,6 @@ import torch
 from torchrl_sd.checks import (
     check_bool,
     check_choice,
-    check_fraction,
-    check_positive,
-    check_positive_int,
 )
 from torchrl_sd.masks import ON_EMPTY, SIDES
 from torchrl_sd.training.envs import FAMILIES
@@ -36,6 +36,119 @@ DROPOUT_MASKS: tuple[str, ...] = ("loss", "buffer")
 
 class ConfigError(ValueError):
     """A configuration value that cannot work; the message names it."""
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The values a numeric configuration field may take: ``low``..``high``, each end open or not.
+
+    Args:
+        low, high: the ends (``math.inf`` for none; every value must be finite).
+        low_open, high_open: whether the end itself is refused.
+        integer: only integers (``True`` is not one).
+        allow_none: ``null`` is allowed too (the feature is off).
+        families: the ``algo.family`` values the field belongs to (``None``: every one).
+    """
+
+    low: float
+    high: float = math.inf
+    low_open: bool = False
+    high_open: bool = True
+    integer: bool = False
+    allow_none: bool = False
+    families: tuple[str, ...] | None = None
+
+    def admits(self, value: Any) -> bool:
+        """Whether ``value`` is within the bound."""
+        if value is None:
+            return self.allow_none
+        if isinstance(value, bool) or not isinstance(value, int if self.integer else (int, float)):
+            return False
+        if not math.isfinite(value):
+            return False
+        above_low = value > self.low if self.low_open else value >= self.low
+        below_high = value < self.high if self.high_open else value <= self.high
+        return above_low and below_high
+
+    def describe(self) -> str:
+        """The bound in words, as the error message says it."""
+        kind = "an integer" if self.integer else "a finite number"
+        if self.high == math.inf:
+            if self.integer:
+                what = f"an integer >= {self.low:g}" if self.low != 1 else "a positive integer"
+            elif self.low == 0 and self.low_open:
+                what = "a positive finite number"
+            else:
+                what = f"{kind} {'>' if self.low_open else '>='} {self.low:g}"
+        else:
+            left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
+            what = f"{kind} in {left}{self.low:g}, {self.high:g}{right}"
+        return what + (" or null" if self.allow_none else "")
+
+
+_PPO_ESPO = ("ppo", "espo")
+_TRPO = ("trpo",)
+_POSITIVE = Bound(0, low_open=True)
+_POSITIVE_INT = Bound(1, integer=True)
+
+#: Every numeric field a user can set, with its bound: the one place they are declared.
+#: ``env.*`` values reach the run through the ``algo`` fields and ``total_frames``/``num_envs``
+#: they are interpolated into, which are bounded here.
+BOUNDS: dict[str, Bound] = {
+    "seed": Bound(0, integer=True),
+    "total_frames": _POSITIVE_INT,
+    "num_envs": _POSITIVE_INT,
+    "threads": _POSITIVE_INT,
+    "eval.interval_frames": Bound(0, integer=True),
+    "eval.episodes": _POSITIVE_INT,
+    "eval.max_steps": _POSITIVE_INT,
+    "checkpoint.interval_iterations": _POSITIVE_INT,
+    "algo.frames_per_batch": _POSITIVE_INT,
+    "algo.minibatch_size": _POSITIVE_INT,
+    "algo.epochs": _POSITIVE_INT,
+    # gamma = 1: the undiscounted return; above 1 the return grows without bound
+    "algo.gamma": Bound(0, 1, low_open=True, high_open=False),
+    "algo.lmbda": Bound(0, 1, high_open=False),
+    "algo.max_grad_norm": Bound(0, low_open=True, allow_none=True),
+    "algo.early_stop_delta": Bound(0, low_open=True, allow_none=True),
+    "algo.dropout.quantile": Bound(0, 1, low_open=True, high_open=False),
+    "algo.dropout.adaptive_target": Bound(0, 1, low_open=True),
+    # PPO and ESPO
+    "algo.lr": Bound(0, low_open=True, families=_PPO_ESPO),
+    "algo.adam_eps": Bound(0, low_open=True, families=_PPO_ESPO),
+    # the ratio's clip range [1 - epsilon, 1 + epsilon] must keep its lower end positive
+    "algo.clip_epsilon": Bound(0, 1, low_open=True, families=_PPO_ESPO),
+    "algo.critic_coeff": Bound(0, families=_PPO_ESPO),
+    "algo.entropy_coeff": Bound(0, families=_PPO_ESPO),
+    "algo.dropout.delta": Bound(0, low_open=True, allow_none=True, families=_PPO_ESPO),
+    "algo.dropout.variance_target": Bound(0, low_open=True, families=_PPO_ESPO),
+    # TRPO
+    "algo.dropout.rho": Bound(0, low_open=True, allow_none=True, families=_TRPO),
+    "algo.max_kl": Bound(0, low_open=True, families=_TRPO),
+    "algo.cg_iterations": Bound(1, integer=True, families=_TRPO),
+    "algo.cg_damping": Bound(0, families=_TRPO),
+    "algo.line_search_steps": Bound(1, integer=True, families=_TRPO),
+    "algo.backtrack_coeff": Bound(0, 1, low_open=True, families=_TRPO),
+    "algo.critic_lr": Bound(0, low_open=True, families=_TRPO),
+    "algo.critic_steps": Bound(1, integer=True, families=_TRPO),
+}
+
+
+def _lookup(cfg: Any, key: str) -> Any:
+    value = cfg
+    for part in key.split("."):
+        value = value[part]
+    return value
+
+
+def check_bounds(cfg: Any) -> None:
+    """Raise :class:`ConfigError` for the first field of :data:`BOUNDS` outside its bound."""
+    for key, bound in BOUNDS.items():
+        if bound.families is not None and cfg.algo.family not in bound.families:
+            continue
+        value = _lookup(cfg, key)
+        if not bound.admits(value):
+            raise ConfigError(f"{key} must be {bound.describe()}, got {value!r}.")
 
 
 def check_env_id(family: str, name: str) -> None:
@@ -86,16 +199,15 @@ def resolve_device(name: str) -> torch.device:
 
 
 def _check_criterion(dropout: Any, criteria: tuple[str, ...], threshold: str) -> None:
-    """``algo.dropout.criterion`` among ``criteria``, with the settings it reads; ``threshold``
-    (``delta`` or ``rho``) is the adaptive criterion's start, so it must be set."""
+    """``algo.dropout.criterion`` among ``criteria``; ``threshold`` (``delta`` or ``rho``) is the
+    adaptive criterion's start, so it must be set (its bound and the criteria's settings are
+    in :data:`BOUNDS`)."""
     check_choice("algo.dropout.criterion", dropout.criterion, criteria)
-    if dropout.criterion == "quantile":
-        check_fraction("algo.dropout.quantile", dropout.quantile)
-    if dropout.criterion == "variance":
-        check_positive("algo.dropout.variance_target", dropout.variance_target)
-    if dropout.criterion == "adaptive":
-        check_positive(f"algo.dropout.{threshold}", dropout[threshold])
-        check_fraction("algo.dropout.adaptive_target", dropout.adaptive_target, include_one=False)
+    if dropout.criterion == "adaptive" and dropout[threshold] is None:
+        raise ConfigError(
+            f"algo.dropout.criterion='adaptive' starts from algo.dropout.{threshold}, which is "
+            "null; set it to a positive number."
+        )
 
 
 def validate_config(cfg: Any) -> None:
@@ -115,14 +227,7 @@ def validate_config(cfg: Any) -> None:
 def _validate(cfg: Any) -> None:
     algo, env = cfg.algo, cfg.env
     check_choice("algo.family", algo.family, LOSS_FAMILIES)
-    for name in ("frames_per_batch", "minibatch_size", "epochs"):
-        check_positive_int(f"algo.{name}", algo[name])
-    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
-        raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}.")
-    check_positive_int("total_frames", cfg.total_frames)
-    check_positive_int("num_envs", cfg.num_envs)
-    check_positive("algo.gamma", algo.gamma)
-    check_positive("algo.lmbda", algo.lmbda)
+    check_bounds(cfg)
     if algo.frames_per_batch % cfg.num_envs:
         raise ConfigError(
             f"algo.frames_per_batch={algo.frames_per_batch} is not a multiple of num_envs={cfg.num_envs}."
@@ -145,20 +250,12 @@ def _validate(cfg: Any) -> None:
         )
     dropout = algo.dropout
     if algo.family == "trpo":
-        check_positive("algo.dropout.rho", dropout.rho, allow_none=True)
         # on the per-state KL: the fixed rho, its quantile form, or rho adapted to a kept share
         _check_criterion(dropout, TRPO_CRITERIA, "rho")
-        check_positive("algo.max_kl", algo.max_kl)
-        check_positive("algo.critic_lr", algo.critic_lr)
-        check_positive_int("algo.critic_steps", algo.critic_steps)
     else:
-        check_positive("algo.dropout.delta", dropout.delta, allow_none=True)
-        check_positive("algo.lr", algo.lr)
-        check_positive("algo.clip_epsilon", algo.clip_epsilon)
         _check_criterion(dropout, CRITERIA, "delta")
         check_choice("algo.dropout.side", dropout.side, SIDES)
         check_choice("algo.lr_decay", algo.lr_decay, ("linear", "none"))
-    check_positive("algo.early_stop_delta", algo.early_stop_delta, allow_none=True)
     check_choice("algo.dropout.on_empty", dropout.on_empty, ON_EMPTY)
     check_bool("compile", cfg.compile)
     if cfg.compile and resolve_device(cfg.device).type == "cpu" and not _cxx_compiler():
@@ -186,8 +283,5 @@ def _validate(cfg: Any) -> None:
         raise ConfigError(
             "logger=tensorboard needs the tensorboard package: pip install tensorboard."
         )
-    if cfg.eval.interval_frames:
-        check_positive_int("eval.episodes", cfg.eval.episodes)
-    check_positive_int("checkpoint.interval_iterations", cfg.checkpoint.interval_iterations)
     resolve_device(cfg.device)
     check_env_id(env.family, env.name)

@@ -30,6 +30,9 @@ resume: true            # a run directory with a checkpoint continues from it
 
 hydra:
   callbacks:
+    # a run directory that cannot be written is one error: line, not Hydra's traceback
+    run_dir_check:
+      _target_: torchrl_sd.training.run_dir_check.RunDirCheckCallback
     # a SLURM sweep on a cluster without job accounting polls squeue, not sacct (torchrl_sd/training/slurm.py)
     slurm_accounting:
       _target_: torchrl_sd.training.slurm.SlurmAccountingCallback

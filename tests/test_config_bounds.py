@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import copy
+import contextlib
 import math
 
 import pytest
@@ -26,15 +26,22 @@ def configs():
 SIZES = ("total_frames", "num_envs", "algo.frames_per_batch", "algo.minibatch_size")
 
 
+@contextlib.contextmanager
 def with_value(cfg, key: str, value, accepted: bool):
-    """``cfg`` with ``key`` set; the relational checks (batch multiples, budget) kept true."""
-    changed = copy.deepcopy(cfg)
-    OmegaConf.update(changed, "total_frames", 10**9)
+    """``cfg`` with ``key`` set, the relational checks (batch multiples, budget) kept true; then
+    restored (a copy of a composed config per value would take most of the test's time)."""
+    changed = ("total_frames", key, *(SIZES if key in SIZES and accepted else ()))
+    saved = {name: OmegaConf.select(cfg, name) for name in changed}
+    OmegaConf.update(cfg, "total_frames", 10**9)
     if key in SIZES and accepted:  # a valid size: the others equal to it, a budget of one batch
         for other in SIZES:
-            OmegaConf.update(changed, other, value)
-    OmegaConf.update(changed, key, value)
-    return changed
+            OmegaConf.update(cfg, other, value)
+    OmegaConf.update(cfg, key, value)
+    try:
+        yield cfg
+    finally:
+        for name, original in saved.items():
+            OmegaConf.update(cfg, name, original)
 
 
 def outside_and_inside(bound) -> list[tuple[object, bool]]:
@@ -65,12 +72,12 @@ def test_each_end_of_each_declared_bound_is_refused_or_accepted(configs, key):
     families = bound.families or ("ppo", "trpo")
     for family in families:
         for value, accepted in outside_and_inside(bound):
-            cfg = with_value(configs[family], key, value, accepted)
-            if accepted:
-                validate_config(cfg)
-                continue
-            with pytest.raises(ConfigError) as raised:
-                validate_config(cfg)
+            with with_value(configs[family], key, value, accepted) as cfg:
+                if accepted:
+                    validate_config(cfg)
+                    continue
+                with pytest.raises(ConfigError) as raised:
+                    validate_config(cfg)
             assert str(raised.value).startswith(f"{key} must be"), (value, str(raised.value))
 
 

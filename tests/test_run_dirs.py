@@ -8,8 +8,10 @@ proxy that counts those calls and fails the n-th.
 
 from __future__ import annotations
 
+import copy
 import csv
 import errno
+import functools
 import json
 import os
 import shutil
@@ -71,8 +73,14 @@ class FaultyOS:
         return counted
 
 
-def cfg_of(*overrides: str):
+@functools.cache
+def _composed(overrides: tuple[str, ...]):
     return compose_config(*TINY, *overrides)
+
+
+def cfg_of(*overrides: str):
+    """The tiny run's configuration (composed once per set of overrides: Hydra is slow at it)."""
+    return copy.deepcopy(_composed(overrides))
 
 
 def run(run_dir: Path, *overrides: str, faults: FaultyOS | None = None) -> int:
@@ -245,7 +253,8 @@ def test_a_resume_with_another_configuration_is_refused_naming_what_differs(
 def test_a_torn_last_row_is_dropped_and_written_again(tmp_path, partial, reference, capsys):
     run_dir = copy_of(partial, tmp_path / "run")
     metrics = run_dir / "metrics.csv"
-    metrics.write_bytes(metrics.read_bytes() + b"2,128,0.5,-3")  # cut off mid-row
+    # iteration 2's row cut off after one byte: read as a row, it would be iteration 1's again
+    metrics.write_bytes(metrics.read_bytes() + b"1")
     assert run(run_dir) == 0
     assert "dropped the last row" in capsys.readouterr().err
     assert metrics_without_wall_time(run_dir) == reference

@@ -264,10 +264,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--batches must be at least 1, got {args.batches}")
     if args.rho is not None and not args.rho > 0:
         parser.error(f"--rho must be positive, got {args.rho}")
+    from torchrl_sd.training.checkpoint import load_checkpoint
+    from torchrl_sd.training.run_files import CHECKPOINT_FILE, RunDirError
+
     try:
         for run_dir in args.runs:  # every run checked before any environment is built
             trpo_run_config(run_dir)
-    except (FileNotFoundError, ValueError) as error:
+            load_checkpoint(run_dir / CHECKPOINT_FILE)  # plain data, unchanged: or one line
+    except (FileNotFoundError, ValueError, RunDirError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)

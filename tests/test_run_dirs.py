@@ -159,6 +159,7 @@ def test_a_kill_at_any_write_of_a_resume_then_a_rerun_equals_the_uninterrupted_r
         assert run(run_dir) == 0, n
         assert metrics_without_wall_time(run_dir) == reference, n
         assert json.loads((run_dir / "summary.json").read_text())["status"] == "completed"
+        assert not list(run_dir.rglob(".*.tmp")), n  # what the kill left is cleaned up
 
 
 def test_a_full_disk_at_any_write_of_a_resume_is_one_error_line_and_resumable(

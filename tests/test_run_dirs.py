@@ -159,7 +159,17 @@ def test_a_kill_at_any_write_of_a_resume_then_a_rerun_equals_the_uninterrupted_r
         assert run(run_dir) == 0, n
         assert metrics_without_wall_time(run_dir) == reference, n
         assert json.loads((run_dir / "summary.json").read_text())["status"] == "completed"
-        assert not list(run_dir.rglob(".*.tmp")), n  # what the kill left is cleaned up
+
+
+def test_temporary_files_a_kill_left_are_removed_by_the_next_run(tmp_path, partial, reference):
+    run_dir = copy_of(partial, tmp_path / "run")
+    # a SIGKILL between the temporary file's creation and its rename leaves it behind
+    left = [run_dir / ".metrics.csv.k2x9a.tmp", run_dir / "checkpoints" / ".last.pt.q8z1b.tmp"]
+    for path in left:
+        path.write_bytes(b"half a file")
+    assert run(run_dir) == 0
+    assert not any(path.exists() for path in left)
+    assert metrics_without_wall_time(run_dir) == reference
 
 
 def test_a_full_disk_at_any_write_of_a_resume_is_one_error_line_and_resumable(

@@ -9,6 +9,9 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
+from torchrl.modules.distributions import LLMMaskedCategorical
+from torchrl.objectives.llm import GRPOLoss
 
 from torchrl_sd import corrections as c
 
@@ -99,7 +102,8 @@ def test_drift_mismatch_and_combined_ratios():
     assert mismatch.tolist() == expected(log_old, log_sampler)
     assert combined.tolist() == expected(log_theta, log_sampler)
     torch.testing.assert_close(combined, drift + mismatch)
-    assert not mismatch.requires_grad
+    with_grad = [torch.tensor(x, requires_grad=True) for x in (log_old, log_sampler)]
+    assert not c.mismatch_log_ratio(*with_grad, tv).requires_grad
     drift.sum().backward()
     assert theta.grad.tolist() == [[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]]
 
@@ -157,6 +161,54 @@ def test_kl_threshold_mask_is_torchrl_grpo_rule():
     assert expected[0] == [True, True, True, False]
     mask = c.kl_threshold_mask(torch.tensor(rows), torch.tensor(valid), tau)
     assert mask.tolist() == expected
+
+
+class TokenPolicy(torch.nn.Module):
+    """One free logit vector per token position: the smallest policy TorchRL's GRPOLoss takes."""
+
+    def __init__(self, batch: int, tokens: int, vocabulary: int) -> None:
+        super().__init__()
+        generator = torch.Generator().manual_seed(0)
+        self.logits = torch.nn.Parameter(
+            torch.randn(batch, tokens, vocabulary, generator=generator)
+        )
+
+    def get_dist(self, tensordict, logits_key="logits"):
+        return LLMMaskedCategorical(self.logits, tensordict["mask"])
+
+
+def test_kl_threshold_mask_reproduces_torchrl_grpo_loss():
+    """GRPOLoss(kl_mask_threshold=tau) gives the loss and ESS of a plain GRPOLoss whose mask is
+    ANDed with this token mask on log pi_theta - log pi_sampler (TorchRL's own comparison)."""
+    batch, tokens, vocabulary, tau = 4, 6, 5, 0.05
+    policy = TokenPolicy(batch, tokens, vocabulary)
+    generator = torch.Generator().manual_seed(1)
+    valid = torch.ones(batch, tokens, dtype=torch.bool)
+    valid[:, :2] = False  # the prompt
+    sampled = torch.where(
+        valid, torch.randint(vocabulary, (batch, tokens), generator=generator), -100
+    )
+    with torch.no_grad():
+        log_prob = LLMMaskedCategorical(policy.logits, valid).log_prob(sampled)
+    sampler_log_prob = log_prob + 0.5 * torch.randn(batch, tokens, generator=generator)
+    advantage = torch.randn(batch, 1, 1, generator=generator).expand(batch, tokens, 1)
+    data = TensorDict(
+        {
+            "mask": valid,
+            ("tokens", "full"): sampled,
+            ("log_probs", "full"): torch.where(valid, sampler_log_prob, 0.0),
+            "advantage": advantage.clone(),
+        },
+        batch_size=[batch],
+    )
+    kept = c.kl_threshold_mask(c.combined_log_ratio(log_prob, sampler_log_prob, valid), valid, tau)
+    assert 0 < kept.sum() < valid.sum()
+    reference = GRPOLoss(policy, kl_mask_threshold=tau)(data.clone())
+    masked = data.clone()
+    masked["mask"] = kept
+    ours = GRPOLoss(policy)(masked)
+    assert torch.equal(ours.loss_objective, reference.loss_objective)
+    assert torch.equal(ours.ESS, reference.ESS)
 
 
 # -- token-level weights -----------------------------------------------------------------------

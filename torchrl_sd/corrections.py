@@ -54,7 +54,7 @@ def _check_pair(name: str, x: torch.Tensor, valid: torch.Tensor) -> None:
 def _check_band(low: float, high: float) -> tuple[float, float]:
     """``(log(low), log(high))`` for a band ``0 <= low < high <= inf``."""
     numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (low, high))
-    if not numbers or not 0 <= low < high or math.isnan(high):
+    if not numbers or not 0 <= low < high:
         raise ValueError(f"the band must satisfy 0 <= low < high, got low={low!r}, high={high!r}.")
     return (math.log(low) if low > 0 else -math.inf), math.log(high)
 
@@ -68,6 +68,15 @@ def _valid_log_ratio(log_ratio: torch.Tensor, valid: torch.Tensor) -> torch.Tens
 def _in_band(log_ratio: torch.Tensor, low: float, high: float) -> torch.Tensor:
     log_low, log_high = _check_band(low, high)
     return (log_ratio >= log_low) & (log_ratio <= log_high)
+
+
+def _difference(
+    minuend: torch.Tensor, subtrahend: torch.Tensor, valid: torch.Tensor, names: tuple[str, str]
+) -> torch.Tensor:
+    """``minuend - subtrahend`` on valid tokens, 0 on padding; the gradient flows through both."""
+    _check_pair(names[0], minuend, valid)
+    _check_pair(names[1], subtrahend, valid)
+    return torch.where(valid, minuend - torch.where(valid, subtrahend, 0), 0)
 
 
 def _to_tokens(keep_sequence: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -98,9 +107,7 @@ def drift_log_ratio(
         >>> drift_log_ratio(torch.tensor([-1.0, -2.0, 0.0]), torch.tensor([-1.5, -2.0, -torch.inf]), valid)
         tensor([0.5000, 0.0000, 0.0000])
     """
-    _check_pair("log_prob", log_prob, valid)
-    _check_pair("old_log_prob", old_log_prob, valid)
-    return torch.where(valid, log_prob - torch.where(valid, old_log_prob, 0), 0)
+    return _difference(log_prob, old_log_prob, valid, ("log_prob", "old_log_prob"))
 
 
 def mismatch_log_ratio(
@@ -148,7 +155,7 @@ def combined_log_ratio(
         >>> combined_log_ratio(torch.tensor([-1.0]), torch.tensor([-1.5]), torch.tensor([True]))
         tensor([0.5000])
     """
-    return drift_log_ratio(log_prob, sampler_log_prob, valid)
+    return _difference(log_prob, sampler_log_prob, valid, ("log_prob", "sampler_log_prob"))
 
 
 # -- token-level masks and weights -------------------------------------------------------------
@@ -583,7 +590,7 @@ def correction_diagnostics(
     values = torch.where(valid, log_r, torch.nan).flatten()
     levels = torch.tensor(quantiles, dtype=log_r.dtype, device=log_r.device)
     quantile_values = torch.nanquantile(values, levels) if values.numel() else levels * 0
-    out = {
+    return {
         "kept_fraction_tokens": kept.sum().to(log_r.dtype) / count,
         "kept_fraction_sequences": (kept.any(-1) & sequences).sum().to(log_r.dtype)
         / sequences.sum().clamp_min(1).to(log_r.dtype),
@@ -599,4 +606,3 @@ def correction_diagnostics(
         "ESS": effective_sample_size(log_r, valid),
         "chi_square": mean((ratio - 1) ** 2),
     }
-    return out

@@ -258,7 +258,7 @@ def test_cispo_clipped_weight():
 
 
 def test_sequence_ratios_over_valid_tokens():
-    """Product ratio sum_t log r (TRL's sequence modes) and GSPO's geometric mean
+    """Product ratio sum_t log r (verl's seq_sum_k1) and GSPO's geometric mean
     (Zheng et al. 2025, arXiv:2507.18071): s_i = (prod_{t valid} r_t)^(1/|V_i|); a sequence of
     only padding has ratio 1."""
     log_m, valid = batch()

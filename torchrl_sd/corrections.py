@@ -323,8 +323,8 @@ def sequence_log_ratio_sum(log_ratio: torch.Tensor, valid: torch.Tensor) -> torc
     .. math:: \log \prod_{t \in V_i} r_{i,t} = \sum_{t \in V_i} \log r_{i,t}
 
     over the valid tokens :math:`V_i` of each sequence; 0 (a ratio of 1) for a sequence of only
-    padding. It keeps the gradient of ``log_ratio`` (none from padding). This is the sequence
-    ratio of TRL's ``sequence_mask``/``sequence_truncate`` and verl's ``seq_sum_k1``.
+    padding. It keeps the gradient of ``log_ratio`` (none from padding). verl's ``rollout_rs``
+    ``seq_sum_k1`` bounds this quantity.
 
     Args:
         log_ratio: per-token log-ratio, ``(..., T)``.
@@ -379,9 +379,9 @@ def sequence_band_mask(
     .. math:: k_{i,t} = \mathbb{1}\Bigl[\text{low} \le \prod_{t' \in V_i} m_{i,t'}
               \le \text{high}\Bigr] \quad \text{for every } t \in V_i
 
-    both ends inclusive, compared in log space on :func:`sequence_log_ratio_sum`. TRL's
-    ``vllm_importance_sampling_mode="sequence_mask"`` (its default, ``clip_max=3.0``) and verl's
-    ``rollout_rs`` ``seq_sum_k1``.
+    both ends inclusive, compared in log space on :func:`sequence_log_ratio_sum`: verl's
+    ``rollout_rs`` ``seq_sum_k1``. TRL's sequence-level MIS,
+    ``vllm_importance_sampling_mode="sequence_mask"``, is its default with ``clip_max=3.0``.
 
     Args:
         log_ratio: per-token log-ratio, ``(..., T)``.
@@ -441,9 +441,9 @@ def any_token_outside_mask(
     .. math:: k_{i,t} = \prod_{t' \in V_i} \mathbb{1}[\text{low} \le m_{i,t'} \le \text{high}]
               \quad \text{for every } t \in V_i
 
-    both ends inclusive (a token exactly at an end is inside). The outlier rule SkyRL adds to
-    its geometric sequence mask and verl's ``rollout_rs`` ``seq_max`` variants. Padding is
-    never an outlier.
+    both ends inclusive (a token exactly at an end is inside). The outlier rule SkyRL can add
+    to its geometric sequence mask; verl's ``rollout_rs`` ``seq_max`` variants bound the
+    largest per-token divergence of a sequence in the same spirit. Padding is never an outlier.
 
     Args:
         log_ratio: per-token log-ratio, ``(..., T)``.

@@ -14,6 +14,7 @@ import pytest
 
 from torchrl_sd.report import stats
 from torchrl_sd.report.cli import main
+from torchrl_sd.report.records import find_run_dirs
 from torchrl_sd.report.reference import (
     ATARI_REFERENCE_FILE,
     PAPER_ATARI_FILE,
@@ -21,8 +22,8 @@ from torchrl_sd.report.reference import (
     atari_reference_scores,
     read_packaged_text,
 )
-from torchrl_sd.report.runs import find_run_dirs, load_run
-from torchrl_sd.training.run_files import METRIC_COLUMNS, final_eval_return, final_return
+from torchrl_sd.report.runs import load_run
+from torchrl_sd.run_schema import METRIC_COLUMNS, final_eval_return, final_return
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -183,6 +184,20 @@ def test_train_summary_uses_the_shared_definitions():
     }
     assert {"final_return", "final_eval_return"} <= called
     assert not any(isinstance(node, ast.Slice) for node in ast.walk(function))  # no own window
+
+
+def test_config_interpolations_are_read_literally(tmp_path: Path, monkeypatch):
+    """A config that asks for the machine's environment gets its text, never the value."""
+    monkeypatch.setenv("SOME_VAR", "value-of-the-machine")
+    run = write_run(tmp_path / "runs" / "a", "dog-run", "ppo", 0, 5.0)
+    config = (run / "config.yaml").read_text().replace("name: ppo", "name: ${oc.env:SOME_VAR}")
+    (run / "config.yaml").write_text(config + "logger:\n  project: x${oc.env:SOME_VAR}\n")
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "runs"), "--out", str(out), "--reps", "10", "--no-figures"]) == 0
+    texts = {path.name: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    assert len(texts) == 9 and not [n for n, t in texts.items() if b"value-of-the-machine" in t]
+    assert result(out, "dog-run", "${oc.env:SOME_VAR}")["n_seeds"] == "1"
+    assert "algo.name, logger.project read literally" in texts["results.md"].decode()
 
 
 # ----------------------------------------------------------------------------- results table
@@ -532,7 +547,6 @@ def test_aggregates_are_deterministic(sweep: Path, tmp_path: Path):
 def test_atari_normalisation_by_hand(tmp_path: Path):
     _, random, human = atari_reference_scores()["pong"]
     assert (random, human) == (-20.7, 14.6)
-    assert stats.human_normalise(0.0, random, human) == pytest.approx(20.7 / 35.3)
     for seed, final in enumerate([10.0, 20.0]):
         write_run(tmp_path / "runs" / str(seed), "ALE/Pong-v5", "ppo", seed, final)
     out = tmp_path / "out"
@@ -768,7 +782,7 @@ def test_report_from_records_equals_report_from_runs(tmp_path: Path):
         {k: v for k, v in r.items() if k not in drop} for r in rows_runs
     ]
     assert all(r["machine"] == "" for r in rows_runs)
-    from torchrl_sd.training.run_files import cpu_model
+    from torchrl_sd.run_schema import cpu_model
 
     assert all(r["machine"] == cpu_model() != "" for r in rows_records)
     first = next(r for r in rows_records if r["path"].endswith("algo=ppo,seed=0"))
@@ -895,9 +909,10 @@ def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
     assert np.allclose(ratio, 0.5)
     # the variant's two seeds resampled: means 0.1, 0.2, 0.3 -> ratios 0.25, 0.5, 0.75
     assert np.allclose(low, 0.25) and np.allclose(high, 0.75)
-    from torchrl_sd.report.diagnostics import diagnostics_rows
+    from torchrl_sd.report.diagnostics import diagnostics_table
+    from torchrl_sd.report.formatting import records
 
-    row = next(r for r in diagnostics_rows(cells) if r["algo"] == "sd_ppo")
+    row = next(r for r in records(diagnostics_table(cells)) if r["algo"] == "sd_ppo")
     assert row["surrogate_variance_mean"] == pytest.approx(0.2)
     assert (row["surrogate_variance_ci_low"], row["surrogate_variance_ci_high"]) == pytest.approx(
         (0.1, 0.3)
@@ -933,31 +948,32 @@ def test_every_committed_report_was_written_from_committed_records_alone():
 
 @pytest.mark.parametrize("report_dir", COMMITTED_REPORTS)
 def test_a_committed_report_rebuilds_from_its_records(report_dir: str, tmp_path: Path):
-    """Every number of the committed tables comes from the records its arguments.json names."""
+    """Every table of the committed report but the aggregates (minutes of bootstrap) comes, byte
+    for byte, from the records its arguments.json names."""
+    from torchrl_sd.report import diagnostics, results
     from torchrl_sd.report.cells import build_cells
     from torchrl_sd.report.cli import report_arguments
-    from torchrl_sd.report.diagnostics import (
-        OVER_TRAINING_COLUMNS,
-        diagnostics_columns,
-        diagnostics_rows,
-        dropout_over_training_rows,
-    )
     from torchrl_sd.report.formatting import write_csv
-    from torchrl_sd.report.results import RESULTS_COLUMNS, results_rows
     from torchrl_sd.report.runs import load_runs
 
     arguments = report_arguments(DOCS_RESULTS / report_dir)
     runs = load_runs(arguments["dirs"], tuple(arguments["group_by"]))
-    cells = build_cells(
-        runs, arguments["include_unfinished"], reps=arguments["reps"], seed=arguments["seed"]
-    )
+    unfinished = arguments["include_unfinished"]
+    cells = build_cells(runs, unfinished, reps=arguments["reps"], seed=arguments["seed"])
+    diagnostic = diagnostics.diagnostics_table(cells)
+    over_training = diagnostics.dropout_over_training_table(cells)
     tables = {
-        "results.csv": (RESULTS_COLUMNS, results_rows(cells)),
-        "diagnostics.csv": (diagnostics_columns(), diagnostics_rows(cells)),
-        "dropout_over_training.csv": (OVER_TRAINING_COLUMNS, dropout_over_training_rows(cells)),
+        "results.csv": results.results_table(cells),
+        "runs.csv": results.runs_table(runs, unfinished),
+        "diagnostics.csv": diagnostic,
+        "dropout_over_training.csv": over_training,
     }
-    for name, (columns, rows) in tables.items():
-        write_csv(tmp_path / name, columns, rows)
+    for name, table in tables.items():
+        write_csv(tmp_path / name, table)
+    (tmp_path / "results.md").write_text(results.render_results(cells, runs))
+    text = diagnostics.render_diagnostics(diagnostic, over_training, arguments["reps"])
+    (tmp_path / "diagnostics.md").write_text(text)
+    for name in [*tables, "results.md", "diagnostics.md"]:
         expected = (DOCS_RESULTS / report_dir / name).read_text()
         assert (tmp_path / name).read_text() == expected, name
 

@@ -73,6 +73,15 @@ class Cells:
         """The cell of an environment and label, if any run has them."""
         return self.cells.get((env, label))
 
+    def in_order(self, envs: list[str] | None = None) -> list[Cell]:
+        """The cells of ``envs`` (default: all), row by row, in column order."""
+        return [
+            c
+            for env in (self.envs if envs is None else envs)
+            for la in self.labels
+            if (c := self.get(env, la))
+        ]
+
     def labels_in(self, family: str) -> list[str]:
         """The labels with a run in ``family``, in column order."""
         present = {label for (env, label) in self.cells if self.family[env] == family}
@@ -91,6 +100,14 @@ class Cells:
         present = set(self.family.values())
         return [f for f in FAMILIES if f in present] + sorted(present - set(FAMILIES))
 
+    def finals_by_task(self, envs: list[str]) -> dict[str, dict[str, list[float]]]:
+        """label -> env -> the final returns of the counted runs."""
+        out: dict[str, dict[str, list[float]]] = {}
+        for cell in self.in_order(envs):
+            if cell.counted:
+                out.setdefault(cell.label, {})[cell.env] = [r.final_return for r in cell.counted]
+        return out
+
 
 def mean_interval(
     values: list[float], reps: int, seed: int, name: str
@@ -102,74 +119,53 @@ def mean_interval(
     return float(low), float(high)
 
 
-def _env_sort_key(env: str, family: str) -> tuple:
-    family_index = FAMILIES.index(family) if family in FAMILIES else len(FAMILIES)
-    return (family_index, family, paper_env_order().get(env_key(env), 10**6), env)
-
-
 def _pair_labels(runs: list[Run]) -> tuple[dict[str, str], dict[str, str], list[str]]:
     """variant label -> baseline label, label -> group head, and notes on unpaired variants."""
     algo_of = {run.label: run.algo for run in runs}
     base_of = {run.label: run.baseline for run in runs}
-    labels = set(algo_of)
     pairs, notes = {}, []
-    for label in sorted(labels):
+    for label in sorted(algo_of):
         algo, baseline = algo_of[label], base_of[label]
         if algo == baseline:
             continue
-        suffix = label[len(algo) :]
-        candidates = [other for other in labels if algo_of[other] == baseline]
-        if baseline + suffix in labels:
-            pairs[label] = baseline + suffix
-        elif baseline in labels:
+        candidates = [other for other in algo_of if algo_of[other] == baseline]
+        if baseline + label[len(algo) :] in algo_of:
+            pairs[label] = baseline + label[len(algo) :]
+        elif baseline in algo_of:
             pairs[label] = baseline
         elif len(candidates) == 1:
             pairs[label] = candidates[0]
         elif candidates:
             notes.append(f"{label}: several {baseline} columns, so it is not paired with one")
-    group = {label: pairs.get(label, label) for label in labels}
-    return pairs, group, notes
-
-
-def _label_sort_key(label: str, group: dict[str, str], base_algo: dict[str, str]) -> tuple:
-    head = group[label]
-    head_algo = base_algo[head]
-    group_index = BASELINE_ORDER.index(head_algo) if head_algo in BASELINE_ORDER else 99
-    is_head = label == head
-    prefix_index = next(
-        (i for i, p in enumerate(VARIANT_PREFIXES) if label.startswith(p)), len(VARIANT_PREFIXES)
-    )
-    return (group_index, head, not is_head, prefix_index, label)
+    return pairs, {label: pairs.get(label, label) for label in algo_of}, notes
 
 
 def _differing_algo_keys(runs: list[Run]) -> list[str]:
     """The ``algo.*`` config keys whose values differ between runs."""
-    if len(runs) < 2:
-        return []
 
     def flatten(node: Any, prefix: str) -> dict[str, Any]:
-        if isinstance(node, dict):
-            out = {}
-            for key, value in node.items():
-                out.update(flatten(value, f"{prefix}.{key}"))
-            return out
-        return {prefix: repr(node)}
+        if not isinstance(node, dict):
+            return {prefix: repr(node)}
+        return {
+            k: v
+            for key, value in node.items()
+            for k, v in flatten(value, f"{prefix}.{key}").items()
+        }
 
     flats = [flatten(run.config.get("algo", {}), "algo") for run in runs]
-    keys = set().union(*flats)
+    keys = set().union(*flats) if len(flats) > 1 else set()
     return sorted(k for k in keys if len({flat.get(k) for flat in flats}) > 1)
 
 
 def _cell_statistics(cell: Cell, reps: int, seed: int) -> None:
+    name = f"{cell.env}/{cell.label}"
     finals = [r.final_return for r in cell.counted]
     cell.mean, cell.std = stats.mean_std(finals)
-    cell.ci_low, cell.ci_high = mean_interval(finals, reps, seed, f"{cell.env}/{cell.label}")
+    cell.ci_low, cell.ci_high = mean_interval(finals, reps, seed, name)
     evals = [r.final_eval_return for r in cell.counted if r.final_eval_return is not None]
     cell.n_eval = len(evals)
     cell.eval_mean, cell.eval_std = stats.mean_std(evals)
-    cell.eval_ci_low, cell.eval_ci_high = mean_interval(
-        evals, reps, seed, f"{cell.env}/{cell.label}/eval"
-    )
+    cell.eval_ci_low, cell.eval_ci_high = mean_interval(evals, reps, seed, f"{name}/eval")
     frames = [r.final_frames for r in cell.counted if r.final_frames is not None]
     cell.frames_min, cell.frames_max = (min(frames), max(frames)) if frames else (None, None)
 
@@ -191,23 +187,20 @@ def build_cells(
     """
     placed = [run for run in runs if run.label is not None and run.env is not None]
     pairs, group, notes = _pair_labels(placed)
-    base_algo = {run.label: run.algo for run in placed}
     family = {run.env: run.family for run in placed}
     cells: dict[tuple[str, str], Cell] = {}
     for run in placed:
-        key = (run.env, run.label)
-        if key not in cells:
-            baseline = pairs.get(run.label, run.label if run.algo == run.baseline else run.baseline)
-            cells[key] = Cell(env=run.env, family=run.family, label=run.label, baseline=baseline)
-        cell = cells[key]
+        baseline = pairs.get(run.label, run.label if run.algo == run.baseline else run.baseline)
+        cell = cells.setdefault(
+            (run.env, run.label), Cell(run.env, run.family, run.label, baseline)
+        )
         cell.runs.append(run)
         run.baseline_label = cell.baseline
         if run.counted(include_unfinished):
             cell.counted.append(run)
         elif run.status != UNFINISHED:
             cell.n_failed += 1
-        if run.status == UNFINISHED:
-            cell.n_unfinished += 1
+        cell.n_unfinished += run.status == UNFINISHED
     for cell in cells.values():
         _cell_statistics(cell, reps, seed)
         seeds = [r.seed for r in cell.counted]
@@ -224,38 +217,37 @@ def build_cells(
         if cell.label != cell.baseline and other is not None:
             if cell.mean is not None and other.mean is not None:
                 cell.better_than_baseline = cell.mean > other.mean
-    envs = sorted(family, key=lambda env: _env_sort_key(env, family[env]))
-    labels = sorted(group, key=lambda label: _label_sort_key(label, group, base_algo))
-    _mark_best(cells, envs, labels, group)
-    return Cells(cells, envs, labels, family, pairs, group, include_unfinished, notes, reps, seed)
 
+    def env_order(env: str) -> tuple:
+        index = FAMILIES.index(family[env]) if family[env] in FAMILIES else len(FAMILIES)
+        return (index, family[env], paper_env_order().get(env_key(env), 10**6), env)
 
-def _mark_best(
-    cells: dict[tuple[str, str], Cell], envs: list[str], labels: list[str], group: dict[str, str]
-) -> None:
-    """Mark, per environment and group of columns, the cell(s) with the highest mean."""
-    for env in envs:
-        for head in dict.fromkeys(group[label] for label in labels):
-            members = [
-                cells[(env, label)]
-                for label in labels
-                if group[label] == head
-                and (env, label) in cells
-                and cells[(env, label)].mean is not None
-            ]
-            if len(members) < 2:
-                continue
-            best = max(cell.mean for cell in members)
-            for cell in members:
-                cell.best_in_group = cell.mean == best
+    algo = {run.label: run.algo for run in placed}
 
+    def label_order(label: str) -> tuple:
+        head = group[label]
+        index = BASELINE_ORDER.index(algo[head]) if algo[head] in BASELINE_ORDER else 99
+        prefix = next((i for i, p in enumerate(VARIANT_PREFIXES) if label.startswith(p)), 3)
+        return (index, head, label != head, prefix, label)
 
-def counted_by_task(cells: Cells, envs: list[str]) -> dict[str, dict[str, list[float]]]:
-    """label -> env -> raw final returns of the counted runs."""
-    out: dict[str, dict[str, list[float]]] = {}
-    for env in envs:
-        for label in cells.labels:
-            cell = cells.get(env, label)
-            if cell is not None and cell.counted:
-                out.setdefault(label, {})[env] = [r.final_return for r in cell.counted]
-    return out
+    result = Cells(
+        cells,
+        sorted(family, key=env_order),
+        sorted(group, key=label_order),
+        family,
+        pairs,
+        group,
+        include_unfinished,
+        notes,
+        reps,
+        seed,
+    )
+    for env in result.envs:  # bold: per environment and group of columns, the highest mean
+        for head in dict.fromkeys(group[label] for label in result.labels):
+            members = [c for c in result.in_order([env]) if group[c.label] == head]
+            members = [c for c in members if c.mean is not None]
+            if len(members) > 1:
+                best = max(c.mean for c in members)
+                for c in members:
+                    c.best_in_group = c.mean == best
+    return result

@@ -19,8 +19,8 @@ from pathlib import Path
 from torchrl_sd.report import aggregates, diagnostics, paper_comparison, results
 from torchrl_sd.report.cells import build_cells
 from torchrl_sd.report.formatting import write_csv
-from torchrl_sd.report.records import RECORD_SUFFIX, archive
-from torchrl_sd.report.runs import find_run_dirs, load_runs
+from torchrl_sd.report.records import RECORD_SUFFIX, archive, find_run_dirs
+from torchrl_sd.report.runs import load_runs
 
 #: Exit status for bad input (a directory that does not exist or holds no run), as argparse's.
 EXIT_BAD_INPUT = 2
@@ -40,87 +40,45 @@ def _label_pair(text: str) -> tuple[str, str]:
     return first, second
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of the report."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of the report, or of its ``archive`` or ``rebuild`` command."""
+    prog = "report" if command is None else f"report {command}"
+    if command == REBUILD_COMMAND:
+        parser = argparse.ArgumentParser(
+            prog=prog,
+            description="Write each report again, from the runs and with the arguments that its "
+            f"{ARGUMENTS_FILE} names (every report writes one).",
+        )
+        parser.add_argument("reports", nargs="+", metavar="OUT", help="report directories")
+        return parser
+    if command == ARCHIVE_COMMAND:
+        parser = argparse.ArgumentParser(
+            prog=prog,
+            description="Write a compressed record of every finished run (config, summary, "
+            "metrics, the machine and the commit) to commit beside the results.",
+        )
+        parser.add_argument("dirs", nargs="+", metavar="DIR", help="run or sweep directories")
+        parser.add_argument("--to", type=Path, required=True, metavar="RECORDS")
+        return parser
     parser = argparse.ArgumentParser(
-        prog="report",
-        description="Tables, aggregate statistics and figures of torchrl_sd training runs. "
-        f"'report {ARCHIVE_COMMAND} --help': keeping a record of runs; "
-        f"'report {REBUILD_COMMAND} --help': writing a report again.",
+        prog=prog,
+        description=f"Tables, aggregate statistics and figures of training runs ('report "
+        f"{ARCHIVE_COMMAND} --help', 'report {REBUILD_COMMAND} --help'); see docs/reports.md.",
     )
     parser.add_argument(
         "dirs",
         nargs="+",
         metavar="DIR",
-        help="run directories (holding config.yaml), run records (*" + RECORD_SUFFIX + ") or "
-        "directories holding either, searched at any depth",
+        help=f"run directories, *{RECORD_SUFFIX} records, or directories holding either",
     )
-    parser.add_argument(
-        "--out", type=Path, help="output directory (default: DIR/report of the first DIR)"
-    )
-    parser.add_argument(
-        "--include-unfinished",
-        action="store_true",
-        help="count runs without summary.json (still running or killed) with their latest metrics",
-    )
-    parser.add_argument(
-        "--group-by",
-        action="append",
-        default=[],
-        metavar="KEY",
-        help="config key (e.g. algo.dropout.delta) whose values split an algorithm into columns; repeatable",
-    )
-    parser.add_argument(
-        "--versus",
-        action="append",
-        default=[],
-        type=_label_pair,
-        metavar="X:Y",
-        help="also give the probability that algorithm label X improves on label Y (besides each "
-        "variant against its baseline), e.g. sd_ppo_quantile:sd_ppo; repeatable",
-    )
-    parser.add_argument(
-        "--reps", type=int, default=5000, help="bootstrap replicates (default 5000)"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
-    parser.add_argument("--no-figures", action="store_true", help="write the tables only")
-    return parser
-
-
-def build_archive_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``report archive``."""
-    parser = argparse.ArgumentParser(
-        prog=f"report {ARCHIVE_COMMAND}",
-        description="Write a compressed record of every finished run (config, summary, metrics, "
-        "the machine and the commit) to commit beside the results; the report reads records "
-        "like run directories.",
-    )
-    parser.add_argument(
-        "dirs",
-        nargs="+",
-        metavar="DIR",
-        help="run directories or sweep directories, searched at any depth",
-    )
-    parser.add_argument(
-        "--to",
-        type=Path,
-        required=True,
-        metavar="RECORDS",
-        help="directory of the records, e.g. docs/results/SWEEP/runs",
-    )
-    return parser
-
-
-def build_rebuild_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``report rebuild``."""
-    parser = argparse.ArgumentParser(
-        prog=f"report {REBUILD_COMMAND}",
-        description=f"Write each report again, from the runs and with the arguments that its "
-        f"{ARGUMENTS_FILE} names (every report writes one).",
-    )
-    parser.add_argument(
-        "reports", nargs="+", metavar="OUT", help="report directories, e.g. docs/results/*/report"
-    )
+    parser.add_argument("--out", type=Path, help="output directory (default: DIR/report)")
+    parser.add_argument("--include-unfinished", action="store_true", help="count unfinished runs")
+    add = parser.add_argument
+    add("--group-by", action="append", default=[], metavar="KEY", help="split by a config key")
+    add("--versus", action="append", default=[], type=_label_pair, metavar="X:Y", help="P(X > Y)")
+    add("--reps", type=int, default=5000, help="bootstrap replicates (default 5000)")
+    add("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
+    add("--no-figures", action="store_true", help="write the tables only")
     return parser
 
 
@@ -172,16 +130,6 @@ def write_report(
     runs = load_runs(list(dirs), tuple(group_by))
     cells = build_cells(runs, include_unfinished, reps=reps, seed=seed)
     out.mkdir(parents=True, exist_ok=True)
-    files = []
-
-    def write(name: str, text: str) -> None:
-        (out / name).write_text(text)
-        files.append(out / name)
-
-    def write_table(name: str, columns: Sequence[str], rows: list[dict]) -> None:
-        write_csv(out / name, columns, rows)
-        files.append(out / name)
-
     arguments = {
         "inputs": [os.path.relpath(Path(d).resolve(), out.resolve()) for d in dirs],
         "include_unfinished": include_unfinished,
@@ -191,25 +139,31 @@ def write_report(
         "seed": seed,
         "figures": figures,
     }
-    write(ARGUMENTS_FILE, json.dumps(arguments, indent=1) + "\n")
-    write("results.md", results.render_results(cells, runs))
-    write_table("results.csv", results.RESULTS_COLUMNS, results.results_rows(cells))
-    write_table("runs.csv", results.RUNS_COLUMNS, results.runs_rows(runs, include_unfinished))
-    diagnostic_rows = diagnostics.diagnostics_rows(cells)
-    over_training = diagnostics.dropout_over_training_rows(cells)
-    write(
-        "diagnostics.md",
-        diagnostics.render_diagnostics(diagnostic_rows, reps)
-        + (diagnostics.render_over_training(over_training) if over_training else ""),
-    )
-    write_table("diagnostics.csv", diagnostics.diagnostics_columns(), diagnostic_rows)
-    write_table("dropout_over_training.csv", diagnostics.OVER_TRAINING_COLUMNS, over_training)
-    aggregate, notes = aggregates.aggregate_rows(cells, reps=reps, seed=seed, versus=versus)
-    write("aggregates.md", aggregates.render_aggregates(aggregate, notes, reps, seed))
-    write_table("aggregates.csv", aggregates.AGGREGATE_COLUMNS, aggregate)
-    comparison = paper_comparison.render_paper_comparison(cells, aggregate)
-    if comparison is not None:
-        write("paper_comparison.md", comparison)
+    diagnostic = diagnostics.diagnostics_table(cells)
+    over_training = diagnostics.dropout_over_training_table(cells)
+    aggregate, notes = aggregates.aggregate_table(cells, reps=reps, seed=seed, versus=versus)
+    texts = {
+        ARGUMENTS_FILE: json.dumps(arguments, indent=1) + "\n",
+        "results.md": results.render_results(cells, runs),
+        "diagnostics.md": diagnostics.render_diagnostics(diagnostic, over_training, reps),
+        "aggregates.md": aggregates.render_aggregates(aggregate, notes, reps, seed),
+        "paper_comparison.md": paper_comparison.render_paper_comparison(cells, aggregate),
+    }
+    tables = {
+        "results.csv": results.results_table(cells),
+        "runs.csv": results.runs_table(runs, include_unfinished),
+        "diagnostics.csv": diagnostic,
+        "dropout_over_training.csv": over_training,
+        "aggregates.csv": aggregate,
+    }
+    files = []
+    for name, text in texts.items():
+        if text is not None:
+            (out / name).write_text(text)
+            files.append(out / name)
+    for name, table in tables.items():
+        write_csv(out / name, table)
+        files.append(out / name)
     warnings = []
     if figures:
         try:
@@ -255,7 +209,7 @@ def rebuild_report(out: Path) -> dict[str, object]:
 
 def rebuild_main(argv: Sequence[str]) -> int:
     """``report rebuild OUT...``; returns the exit status (2 for bad input)."""
-    args = build_rebuild_parser().parse_args(argv)
+    args = build_parser(REBUILD_COMMAND).parse_args(argv)
     try:  # every report's arguments first: a bad one stops before any is written
         arguments = [report_arguments(Path(out)) for out in args.reports]
     except ValueError as error:
@@ -274,7 +228,7 @@ def rebuild_main(argv: Sequence[str]) -> int:
 
 def archive_main(argv: Sequence[str]) -> int:
     """``report archive DIR... --to RECORDS``; returns the exit status (2 for bad input)."""
-    args = build_archive_parser().parse_args(argv)
+    args = build_parser(ARCHIVE_COMMAND).parse_args(argv)
     problem = _bad_input(args.dirs)
     if problem:
         print(f"report {ARCHIVE_COMMAND}: error: {problem}", file=sys.stderr)

@@ -1,12 +1,9 @@
-"""The diagnostics table: per environment and algorithm, each run's mean of the logged diagnostics.
+"""The diagnostics table and the table of sample dropout over training.
 
-The diagnostics are those of sample dropout: the variance of the surrogate objective over the kept
-samples, the range and the mean bias of the probability ratios, the kept fraction and ESPO's
-early-stop step, and, for runs with ``diagnostics.after_step=true``, the ratio deviation and range
-after each step (``metrics.csv`` columns; see ``docs/theory.md``).
-
-The table of dropout over training cuts each run into equal parts of its frames and says, part by
-part, how much the mask kept and how far the ratios went: whether the mask acts, and when.
+The diagnostics are ``metrics.csv`` columns (:data:`~torchrl_sd.run_schema.METRIC_COLUMNS`): per
+environment and algorithm, each run's mean over its iterations, then the mean over the runs. The
+table of dropout over training cuts each run into equal parts of its frames and says, part by part,
+how much the mask kept and how far the ratios went.
 """
 
 from __future__ import annotations
@@ -14,79 +11,62 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from torchrl_sd.report import prose
 from torchrl_sd.report.cells import Cells, mean_interval
-from torchrl_sd.report.formatting import markdown_table
+from torchrl_sd.report.formatting import frame, markdown, records
 from torchrl_sd.report.runs import Run
+from torchrl_sd.run_schema import METRIC_COLUMNS
 
 #: The per-run summaries in ``diagnostics.csv``: the mean over the run's iterations of a
 #: ``metrics.csv`` column, or of its log for ``log_*``.
-DIAGNOSTIC_SUMMARIES: tuple[str, ...] = (
-    "surrogate_variance",
-    "ratio_mean_bias",
-    "ratio_deviation",
-    "log_ratio_max",
-    "log_ratio_min",
-    "kept_fraction",
-    "early_stop_step",
-    "ratio_deviation_after",
-    "log_ratio_max_after",
-    "log_ratio_min_after",
+DIAGNOSTIC_SUMMARIES: tuple[str, ...] = tuple(
+    "surrogate_variance ratio_mean_bias ratio_deviation log_ratio_max log_ratio_min kept_fraction "
+    "early_stop_step ratio_deviation_after log_ratio_max_after log_ratio_min_after".split()
 )
+assert {name.removeprefix("log_") for name in DIAGNOSTIC_SUMMARIES} <= set(METRIC_COLUMNS)
 #: The statistics of each summary over the runs of a cell, as ``<name>_<statistic>`` columns.
 SUMMARY_STATISTICS: tuple[str, ...] = ("mean", "std", "ci_low", "ci_high")
+DIAGNOSTICS_COLUMNS: tuple[str, ...] = (
+    "env",
+    "algo",
+    "n_seeds",
+    *(f"{n}_{s}" for n in DIAGNOSTIC_SUMMARIES for s in SUMMARY_STATISTICS),
+)
 #: The table of dropout over training cuts each run into this many equal parts of its frames.
 TRAINING_PARTS = 10
 #: The columns of ``dropout_over_training.csv``: one row per counted run and part.
-OVER_TRAINING_COLUMNS: tuple[str, ...] = (
-    "env",
-    "algo",
-    "seed",
-    "part",
-    "frames_from",
-    "frames_to",
-    "iterations",
-    "kept_fraction_mean",
-    "kept_fraction_min",
-    "iterations_dropping",
-    "ratio_max_max",
-    "ratio_min_min",
-    "ratio_max_after_max",
-    "ratio_min_after_min",
+OVER_TRAINING_COLUMNS: tuple[str, ...] = tuple(
+    "env algo seed part frames_from frames_to iterations kept_fraction_mean kept_fraction_min "
+    "iterations_dropping ratio_max_max ratio_min_min ratio_max_after_max ratio_min_after_min".split()
 )
 
 
 def run_diagnostic(run: Run, name: str) -> float | None:
     """The mean over ``run``'s iterations of diagnostic ``name`` (``None`` if never logged)."""
+    values = run.column(name.removeprefix("log_"))
     if name.startswith("log_"):
-        column = run.column(name.removeprefix("log_"))
         with np.errstate(divide="ignore", invalid="ignore"):
-            values = np.log(column)
-    else:
-        values = run.column(name)
+            values = np.log(values)
     finite = values[np.isfinite(values)]
     return float(finite.mean()) if finite.size else None
 
 
-def diagnostics_rows(cells: Cells) -> list[dict[str, Any]]:
+def diagnostics_table(cells: Cells) -> pd.DataFrame:
     """One row per environment and algorithm: each diagnostic's mean, std and interval over runs."""
     rows = []
-    for env in cells.envs:
-        for label in cells.labels:
-            cell = cells.get(env, label)
-            if cell is None or not cell.counted:
-                continue
-            row: dict[str, Any] = {"env": env, "algo": label, "n_seeds": len(cell.counted)}
-            for name in DIAGNOSTIC_SUMMARIES:
-                values = [v for run in cell.counted if (v := run_diagnostic(run, name)) is not None]
-                row[f"{name}_mean"] = float(np.mean(values)) if values else None
-                row[f"{name}_std"] = float(np.std(values, ddof=1)) if len(values) > 1 else None
-                row[f"{name}_ci_low"], row[f"{name}_ci_high"] = mean_interval(
-                    values, cells.reps, cells.seed, f"{env}/{label}/{name}"
-                )
-            rows.append(row)
-    return rows
+    for cell in (c for c in cells.in_order() if c.counted):
+        row: dict[str, Any] = {"env": cell.env, "algo": cell.label, "n_seeds": len(cell.counted)}
+        for name in DIAGNOSTIC_SUMMARIES:
+            values = [v for run in cell.counted if (v := run_diagnostic(run, name)) is not None]
+            row[f"{name}_mean"] = float(np.mean(values)) if values else None
+            row[f"{name}_std"] = float(np.std(values, ddof=1)) if len(values) > 1 else None
+            row[f"{name}_ci_low"], row[f"{name}_ci_high"] = mean_interval(
+                values, cells.reps, cells.seed, f"{cell.env}/{cell.label}/{name}"
+            )
+        rows.append(row)
+    return frame(rows, DIAGNOSTICS_COLUMNS)
 
 
 def training_part(frames: np.ndarray, final_frames: float, parts: int) -> np.ndarray:
@@ -107,31 +87,28 @@ def _extreme(values: np.ndarray, reduce: Any) -> float | None:
     return float(reduce(finite)) if finite.size else None
 
 
-def dropout_over_training_rows(cells: Cells, parts: int = TRAINING_PARTS) -> list[dict[str, Any]]:
+def dropout_over_training_table(cells: Cells, parts: int = TRAINING_PARTS) -> pd.DataFrame:
     """Rows of ``dropout_over_training.csv`` (:data:`OVER_TRAINING_COLUMNS`).
 
     Per counted run that logs a kept fraction, per part of its frames: the mean and the least of
     its iterations' kept fractions, how many iterations dropped a sample (kept fraction below 1),
     and the largest ``ratio_max`` and least ``ratio_min`` of its iterations, at the loss and (with
-    ``diagnostics.after_step=true``) after the step. An iteration's value of each column is
-    already the mean over its optimizer steps.
+    ``diagnostics.after_step=true``) after the step.
     """
     rows = []
-    for env in cells.envs:
-        for label in cells.labels:
-            cell = cells.get(env, label)
-            for run in sorted(cell.counted if cell else [], key=lambda r: r.seed or 0):
-                kept = run.column("kept_fraction")
-                frames = run.column("frames")
-                if not np.isfinite(kept).any():
-                    continue
-                final = float(np.nanmax(frames))
-                part_of = training_part(frames, final, parts)
-                for part in range(parts):
-                    index = part_of == part
-                    row: dict[str, Any] = {
-                        "env": env,
-                        "algo": label,
+    for cell in cells.in_order():
+        for run in sorted(cell.counted, key=lambda r: r.seed or 0):
+            kept, frames = run.column("kept_fraction"), run.column("frames")
+            if not np.isfinite(kept).any():
+                continue
+            final = float(np.nanmax(frames))
+            part_of = training_part(frames, final, parts)
+            for part in range(parts):
+                index = part_of == part
+                rows.append(
+                    {
+                        "env": cell.env,
+                        "algo": cell.label,
                         "seed": run.seed,
                         "part": part + 1,
                         "frames_from": round(part * final / parts),
@@ -141,12 +118,16 @@ def dropout_over_training_rows(cells: Cells, parts: int = TRAINING_PARTS) -> lis
                         "kept_fraction_min": _extreme(kept[index], np.min),
                         "iterations_dropping": int((kept[index] < 1.0).sum()),
                     }
-                    for name in ("ratio_max", "ratio_max_after"):
-                        row[f"{name}_max"] = _extreme(run.column(name)[index], np.max)
-                    for name in ("ratio_min", "ratio_min_after"):
-                        row[f"{name}_min"] = _extreme(run.column(name)[index], np.min)
-                    rows.append(row)
-    return rows
+                    | {
+                        f"{n}_max": _extreme(run.column(n)[index], np.max)
+                        for n in ("ratio_max", "ratio_max_after")
+                    }
+                    | {
+                        f"{n}_min": _extreme(run.column(n)[index], np.min)
+                        for n in ("ratio_min", "ratio_min_after")
+                    }
+                )
+    return frame(rows, OVER_TRAINING_COLUMNS)
 
 
 def _fraction_text(value: float | None) -> str:
@@ -163,46 +144,34 @@ def _range_text(lows: list[float | None], highs: list[float | None]) -> str:
     return "[" + ", ".join("" if v is None else f"{v:.3g}" for v in (low, high)) + "]"
 
 
-def render_over_training(rows: list[dict[str, Any]]) -> str:
-    """The section of ``diagnostics.md`` on dropout over training: runs of a cell pooled."""
-    lines = ["", "# Sample dropout over training", "", prose.OVER_TRAINING_DEFINITION]
-    cells = dict.fromkeys((row["env"], row["algo"]) for row in rows)
-    for env in dict.fromkeys(env for env, _ in cells):
-        table = []
-        for algo in (a for e, a in cells if e == env):
-            for part in dict.fromkeys(row["part"] for row in rows):
-                of = [r for r in rows if (r["env"], r["algo"], r["part"]) == (env, algo, part)]
-                kept = [r["kept_fraction_mean"] for r in of if r["kept_fraction_mean"] is not None]
-                dropping = sum(r["iterations_dropping"] for r in of)
-                ranges = [
-                    _range_text(
-                        [r[f"ratio_min{suffix}_min"] for r in of],
-                        [r[f"ratio_max{suffix}_max"] for r in of],
-                    )
-                    for suffix in ("", "_after")
-                ]
-                least = [v for r in of if (v := r["kept_fraction_min"]) is not None]
-                table.append(
-                    [
-                        algo,
-                        str(len(of)),
-                        f"{of[0]['frames_from']:,}-{of[0]['frames_to']:,}",
-                        _fraction_text(float(np.mean(kept)) if kept else None),
-                        _fraction_text(min(least) if least else None),
-                        f"{dropping} of {sum(r['iterations'] for r in of)}",
-                        *ranges,
-                    ]
+def _pooled_parts(table: pd.DataFrame) -> list[dict[str, Any]]:
+    """The runs of each (env, algo, part) of :func:`dropout_over_training_table` pooled."""
+    pooled = []
+    for key in dict.fromkeys(zip(table["env"], table["algo"], table["part"], strict=True)):
+        of = records(
+            table[(table["env"] == key[0]) & (table["algo"] == key[1]) & (table["part"] == key[2])]
+        )
+        kept = [r["kept_fraction_mean"] for r in of if r["kept_fraction_mean"] is not None]
+        least = [r["kept_fraction_min"] for r in of if r["kept_fraction_min"] is not None]
+        pooled.append(
+            {
+                "env": key[0],
+                "algo": key[1],
+                "n": str(len(of)),
+                "frames": f"{of[0]['frames_from']:,}-{of[0]['frames_to']:,}",
+                "kept": _fraction_text(float(np.mean(kept)) if kept else None),
+                "least kept": _fraction_text(min(least) if least else None),
+                "iterations dropping": f"{sum(r['iterations_dropping'] for r in of)} of "
+                f"{sum(r['iterations'] for r in of)}",
+            }
+            | {
+                header: _range_text(
+                    [r[f"ratio_min{s}_min"] for r in of], [r[f"ratio_max{s}_max"] for r in of]
                 )
-        header = ["algo", "n", "frames", "kept", "least kept", "iterations dropping"]
-        header += ["ratio range", "ratio range after the step"]
-        lines += ["", f"## {env}", "", markdown_table(header, table)]
-    return "\n".join(lines) + "\n"
-
-
-def diagnostics_columns() -> tuple[str, ...]:
-    """The columns of ``diagnostics.csv``."""
-    stats_columns = [f"{n}_{s}" for n in DIAGNOSTIC_SUMMARIES for s in SUMMARY_STATISTICS]
-    return ("env", "algo", "n_seeds", *stats_columns)
+                for header, s in (("ratio range", ""), ("ratio range after the step", "_after"))
+            }
+        )
+    return pooled
 
 
 def _summary_text(row: dict[str, Any], name: str) -> str:
@@ -212,17 +181,24 @@ def _summary_text(row: dict[str, Any], name: str) -> str:
     return f"{mean:.3g}" if low is None else f"{mean:.3g} [{low:.3g}, {high:.3g}]"
 
 
-def render_diagnostics(rows: list[dict[str, Any]], reps: int = 5000) -> str:
-    """``diagnostics.md``: per environment, one row per algorithm, the logged diagnostics."""
+def render_diagnostics(table: pd.DataFrame, over_training: pd.DataFrame, reps: int) -> str:
+    """``diagnostics.md``: per environment the diagnostics of each algorithm, then (when a run
+    logs a kept fraction) the runs' parts pooled per environment and algorithm."""
     lines = ["# Diagnostics", "", prose.DIAGNOSTICS_DEFINITION.format(reps=reps)]
-    for env in dict.fromkeys(row["env"] for row in rows):
-        env_rows = [row for row in rows if row["env"] == env]
-        names = [
-            n for n in DIAGNOSTIC_SUMMARIES if any(r[f"{n}_mean"] is not None for r in env_rows)
-        ]
-        table = [
-            [row["algo"], str(row["n_seeds"]), *(_summary_text(row, n) for n in names)]
-            for row in env_rows
-        ]
-        lines += ["", f"## {env}", "", markdown_table(["algo", "n", *names], table)]
+    for env in dict.fromkeys(table["env"]):
+        rows = table[table["env"] == env]
+        names = [n for n in DIAGNOSTIC_SUMMARIES if rows[f"{n}_mean"].notna().any()]
+        spec = {"algo": lambda r: r["algo"], "n": lambda r: str(r["n_seeds"])}
+        spec |= {n: lambda r, n=n: _summary_text(r, n) for n in names}
+        lines += ["", f"## {env}", "", markdown(rows, spec)]
+    if len(over_training):
+        lines += ["", "# Sample dropout over training", "", prose.OVER_TRAINING_DEFINITION]
+        pooled = pd.DataFrame(_pooled_parts(over_training))
+        for env in dict.fromkeys(pooled["env"]):
+            lines += [
+                "",
+                f"## {env}",
+                "",
+                markdown(pooled[pooled["env"] == env].drop(columns="env")),
+            ]
     return "\n".join(lines) + "\n"

@@ -1,12 +1,31 @@
-"""Writing the report's tables: numbers, intervals, Markdown tables and CSV files."""
+"""The report's tables: DataFrames of rows, written as CSV, and one spec to write them as Markdown.
+
+A table spec maps each Markdown column's header to the text of a row's cell; :func:`markdown`
+applies it to a DataFrame's rows (or writes a DataFrame of texts, such as a pivot, as it is).
+"""
 
 from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+
+import pandas as pd
+
+#: A table spec: Markdown header -> the text of a row's cell.
+Spec = dict[str, Callable[[dict[str, Any]], str]]
+
+
+def frame(rows: list[dict[str, Any]], columns: Sequence[str]) -> pd.DataFrame:
+    """``rows`` as a DataFrame of ``columns`` holding the values as given (no casting)."""
+    return pd.DataFrame(rows, columns=list(columns), dtype=object)
+
+
+def records(table: pd.DataFrame) -> list[dict[str, Any]]:
+    """The rows of a DataFrame as dicts."""
+    return table.to_dict("records")
 
 
 def format_number(value: float | None, like: float | None = None) -> str:
@@ -49,10 +68,9 @@ def estimate_interval_text(row: dict[str, Any], percent: bool = False) -> str:
         >>> estimate_interval_text({"estimate": 0.5, "ci_low": 0.25, "ci_high": 0.75}, percent=True)
         '50% [25%, 75%]'
     """
-    scale, unit = (100.0, "%") if percent else (1.0, "")
-    e, lo, hi = (row[k] * scale for k in ("estimate", "ci_low", "ci_high"))
-    digits = 0 if percent else 3
-    return f"{e:.{digits}f}{unit} [{lo:.{digits}f}{unit}, {hi:.{digits}f}{unit}]"
+    scale, unit, digits = (100.0, "%", 0) if percent else (1.0, "", 3)
+    e, lo, hi = (f"{row[k] * scale:.{digits}f}{unit}" for k in ("estimate", "ci_low", "ci_high"))
+    return f"{e} [{lo}, {hi}]"
 
 
 def _csv_value(value: Any) -> str:
@@ -65,29 +83,32 @@ def _csv_value(value: Any) -> str:
     return str(value)
 
 
-def write_csv(path: Path, columns: Sequence[str], rows: list[dict[str, Any]]) -> None:
-    """Write ``rows`` (dicts) with ``columns``; ``None`` -> empty, bools -> ``true``/``false``."""
+def write_csv(path: Path, table: pd.DataFrame) -> None:
+    """Write a DataFrame; ``None`` and NaN -> empty, bools -> ``true``/``false``, floats exact."""
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(columns)
-        for row in rows:
-            writer.writerow([_csv_value(row.get(column)) for column in columns])
+        writer.writerow(table.columns)
+        writer.writerows([_csv_value(v) for v in row] for row in table.itertuples(index=False))
 
 
-def markdown_table(header: Sequence[str], rows: list[Sequence[str]]) -> str:
-    """A GitHub-flavoured Markdown table (``|`` in cells escaped).
+def markdown(table: pd.DataFrame, spec: Spec | None = None) -> str:
+    """A GitHub-flavoured Markdown table of ``table``'s rows through ``spec`` (``|`` escaped).
+
+    Without a spec, the DataFrame's columns are the headers and its values the cells.
 
     Examples:
-        >>> print(markdown_table(["a", "b"], [["1", "x|y"]]))
+        >>> print(markdown(pd.DataFrame({"a": [1]}), {"a": lambda r: str(r["a"]), "b": lambda r: "x|y"}))
         | a | b |
         | --- | --- |
         | 1 | x\\|y |
     """
+    if spec is not None:
+        table = pd.DataFrame(
+            [[text(row) for text in spec.values()] for row in records(table)], columns=list(spec)
+        )
 
-    def clean(cell: object) -> str:
-        return " ".join(str(cell).split()).replace("|", "\\|")  # one line per row
+    def line(cells: Sequence[Any]) -> str:  # one line per row
+        return "| " + " | ".join(" ".join(str(c).split()).replace("|", "\\|") for c in cells) + " |"
 
-    def line(cells: Sequence[str]) -> str:
-        return "| " + " | ".join(clean(c) for c in cells) + " |"
-
-    return "\n".join([line(header), line(["---"] * len(header)), *map(line, rows)])
+    rows = table.itertuples(index=False)
+    return "\n".join([line(table.columns), line(["---"] * len(table.columns)), *map(line, rows)])

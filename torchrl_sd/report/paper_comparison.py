@@ -2,124 +2,73 @@
 
 from __future__ import annotations
 
-from typing import Any
+import pandas as pd
 
 from torchrl_sd.report import prose
 from torchrl_sd.report.cells import Cells
-from torchrl_sd.report.formatting import markdown_table, mean_interval_text
+from torchrl_sd.report.formatting import markdown, mean_interval_text
 from torchrl_sd.report.reference import PAPER_ATARI_HNS, PAPER_COLUMNS, env_key, paper_results
 
+RETURNS_HEADER = ["env", "algo", "paper column", "ours [95% CI]", "n", "frames", "paper"]
+PAIRS_HEADER = ["env", "pair", "SD better (ours)", "SD better (paper)", "agree"]
+HNS_HEADER = ["algo", "games", "mean (ours)", "mean (paper)", "median (ours)", "median (paper)"]
 
-def render_paper_comparison(cells: Cells, aggregate: list[dict[str, Any]]) -> str | None:
+
+def render_paper_comparison(cells: Cells, aggregate: pd.DataFrame) -> str | None:
     """``paper_comparison.md``, or ``None`` when no environment is one of the paper's tasks."""
     paper = paper_results()
-    matched = [env for env in cells.envs if env_key(env) in paper]
-    rows, pair_rows = [], []
-    for env in matched:
+    column = {c.label: PAPER_COLUMNS.get(c.runs[0].algo) for c in cells.in_order()}
+    rows, pairs = [], []
+    for env in (env for env in cells.envs if env_key(env) in paper):
         theirs = paper[env_key(env)]
-        for label in cells.labels:
-            cell = cells.get(env, label)
-            column = PAPER_COLUMNS.get(cell.runs[0].algo) if cell else None
-            if cell is None or cell.mean is None or column not in theirs:
+        for cell in cells.in_order([env]):
+            paper_value = theirs.get(column[cell.label])
+            if cell.mean is None or paper_value is None:
                 continue
-            ours = mean_interval_text(cell.mean, cell.ci_low, cell.ci_high)
-            ratio = f"{cell.mean / theirs[column]:.2f}" if theirs[column] else "—"
-            frames = "—" if cell.frames_max is None else f"{cell.frames_max:,.0f}"
             rows.append(
-                [env, label, column, ours, str(len(cell.counted)), frames, f"{theirs[column]:g}"]
-                + [ratio]
+                [env, cell.label, column[cell.label]]
+                + [mean_interval_text(cell.mean, cell.ci_low, cell.ci_high), str(len(cell.counted))]
+                + [
+                    "—" if cell.frames_max is None else f"{cell.frames_max:,.0f}",
+                    f"{paper_value:g}",
+                ]
+                + [f"{cell.mean / paper_value:.2f}" if paper_value else "—"]
             )
         for variant, baseline in cells.ordered_pairs():
             a, b = cells.get(env, variant), cells.get(env, baseline)
             if not (a and b and a.mean is not None and b.mean is not None):
                 continue
-            ca, cb = PAPER_COLUMNS.get(a.runs[0].algo), PAPER_COLUMNS.get(b.runs[0].algo)
-            if ca not in theirs or cb not in theirs:
+            if column[variant] not in theirs or column[baseline] not in theirs:
                 continue
-            ours_better, paper_better = a.mean > b.mean, theirs[ca] > theirs[cb]
-            pair_rows.append(
-                [
-                    env,
-                    f"{variant} vs {baseline}",
-                    "yes" if ours_better else "no",
-                    "yes" if paper_better else "no",
-                    "yes" if ours_better == paper_better else "**no**",
-                ]
+            ours, in_paper = a.mean > b.mean, theirs[column[variant]] > theirs[column[baseline]]
+            pairs.append(
+                [env, f"{variant} vs {baseline}", "yes" if ours else "no"]
+                + ["yes" if in_paper else "no", "yes" if ours == in_paper else "**no**"]
             )
     if not rows:
         return None
-    lines = [
-        "# Comparison with the paper",
-        "",
-        prose.PAPER_COMPARISON,
-        "",
-        markdown_table(
-            [
-                "env",
-                "algo",
-                "paper column",
-                "ours [95% CI]",
-                "n",
-                "frames",
-                "paper",
-                "ours / paper",
-            ],
-            rows,
-        ),
-    ]
-    if pair_rows:
-        agree = sum(row[-1] == "yes" for row in pair_rows)
+    table = pd.DataFrame(rows, columns=[*RETURNS_HEADER, "ours / paper"])
+    lines = ["# Comparison with the paper", "", prose.PAPER_COMPARISON, "", markdown(table)]
+    if pairs:
+        agree = sum(row[-1] == "yes" for row in pairs)
         lines += [
             "",
             prose.PAPER_PAIRS_TITLE,
             "",
-            prose.PAPER_PAIRS.format(agree=agree, total=len(pair_rows)),
-            "",
-            markdown_table(
-                ["env", "pair", "SD better (ours)", "SD better (paper)", "agree"], pair_rows
-            ),
+            prose.PAPER_PAIRS.format(agree=agree, total=len(pairs)),
         ]
-    hns = [row for row in aggregate if row["group"] == "atari" and row["metric"] == "hns_mean"]
+        lines += ["", markdown(pd.DataFrame(pairs, columns=PAIRS_HEADER))]
+    atari = aggregate[aggregate["group"] == "atari"].set_index(["metric", "algo"])["estimate"]
+    hns = [
+        [algo, str(n_tasks), f"{100 * atari['hns_mean', algo]:.0f}%"]
+        + [f"{PAPER_ATARI_HNS['mean'][column[algo]]:g}%", f"{100 * atari['hns_median', algo]:.0f}%"]
+        + [f"{PAPER_ATARI_HNS['median'][column[algo]]:g}%"]
+        for algo, n_tasks, metric in aggregate[["algo", "n_tasks", "metric"]].itertuples(
+            index=False
+        )
+        if metric == "hns_mean" and column.get(algo) is not None
+    ]
     if hns:
-        medians = {
-            row["algo"]: row
-            for row in aggregate
-            if row["group"] == "atari" and row["metric"] == "hns_median"
-        }
-        hns_rows = []
-        for row in hns:
-            algo = row["algo"]
-            cell = next(c for c in cells.cells.values() if c.label == algo)
-            column = PAPER_COLUMNS.get(cell.runs[0].algo)
-            if column is None:
-                continue
-            hns_rows.append(
-                [
-                    algo,
-                    str(row["n_tasks"]),
-                    f"{100 * row['estimate']:.0f}%",
-                    f"{PAPER_ATARI_HNS['mean'][column]:g}%",
-                    f"{100 * medians[algo]['estimate']:.0f}%",
-                    f"{PAPER_ATARI_HNS['median'][column]:g}%",
-                ]
-            )
-        if hns_rows:
-            lines += [
-                "",
-                "## Atari human-normalised scores",
-                "",
-                prose.PAPER_HNS,
-                "",
-                markdown_table(
-                    [
-                        "algo",
-                        "games",
-                        "mean (ours)",
-                        "mean (paper)",
-                        "median (ours)",
-                        "median (paper)",
-                    ],
-                    hns_rows,
-                ),
-            ]
+        lines += ["", "## Atari human-normalised scores", "", prose.PAPER_HNS, ""]
+        lines.append(markdown(pd.DataFrame(hns, columns=HNS_HEADER)))
     return "\n".join(lines) + "\n"

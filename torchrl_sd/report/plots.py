@@ -1,10 +1,8 @@
 """PNG figures of the report (matplotlib, drawn without pyplot on the Agg canvas).
 
-Per environment: the training curves (return vs frames) and the sample-dropout diagnostics over
-frames (surrogate variance, its ratio to the baseline's, ratio range, ratio mean bias, kept
-fraction, ESPO's early-stop step); per group of tasks: the aggregate intervals and the performance
-profiles. Curves across seeds are interpolated onto a common frame grid, then averaged; the band is
-the 95% bootstrap interval of that mean (:data:`BAND_REPS` replicates, the seeds resampled).
+Per environment: the training curves and the sample-dropout diagnostics over frames; per group of
+tasks: the aggregate intervals and the performance profiles. Curves across seeds are interpolated
+onto a common frame grid, then averaged; the band is the 95% bootstrap interval of that mean.
 """
 
 from __future__ import annotations
@@ -14,17 +12,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from torchrl_sd.report import prose, stats
-from torchrl_sd.report.aggregates import Profile
+from torchrl_sd.report.aggregates import POI, Profile
 from torchrl_sd.report.cells import Cells
+from torchrl_sd.report.formatting import records
 
 #: Points of the common frame grid of an environment.
 GRID_POINTS = 200
 #: Bootstrap replicates of a curve's band (at most: ``--reps`` when lower).
 BAND_REPS = 1000
-
-#: Diagnostic panels: title, metrics column(s), transform, y-scale, y label.
+#: Diagnostic panels: title, metrics column(s) (solid, dashed), transform, y-scale, y label.
 DIAGNOSTICS: tuple[tuple[str, tuple[str, ...], str, str, str], ...] = (
     ("surrogate variance", ("surrogate_variance",), "identity", "log", "variance"),
     (
@@ -100,8 +99,7 @@ def frame_grid(
     """
     logged = [
         run.column("frames")[np.isfinite(run.column("frames")) & np.isfinite(run.column(column))]
-        for label in cells.labels
-        if (cell := cells.get(env, label))
+        for cell in cells.in_order([env])
         for run in cell.counted
     ]
     frames = np.unique(np.concatenate(logged)) if logged else np.array([])
@@ -124,36 +122,22 @@ def seed_curves(
     return np.array(curves).reshape(len(curves), len(grid))
 
 
-def _band_reps(cells: Cells) -> int:
-    return min(cells.reps, BAND_REPS)
-
-
-def _draw(
-    ax: Any,
-    grid: np.ndarray,
-    band: tuple[np.ndarray, np.ndarray, np.ndarray],
-    color: Any,
-    label: str | None,
-    **kw: Any,
-) -> bool:
+def _draw(ax: Any, grid: np.ndarray, band: tuple, color: Any, label: str | None, **kw: Any) -> None:
     """A mean curve and its band; ``band`` is ``(mean, low, high)`` on ``grid``."""
     mean, low, high = band
     if not np.isfinite(mean).any():
-        return False
+        return
     marker = "o" if np.isfinite(mean).sum() < 2 else None  # a single point (e.g. one evaluation)
     ax.plot(grid, mean, color=color, label=label, linewidth=1.5, marker=marker, **kw)
     if np.isfinite(low).any():
         ax.fill_between(grid, low, high, color=color, alpha=0.2, linewidth=0)
-    return True
 
 
-def _mean_band(
-    cells: Cells, curves: np.ndarray, name: str
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _mean_band(cells: Cells, curves: np.ndarray, name: str) -> tuple:
     if curves.size == 0:
         empty = np.full(curves.shape[1:], np.nan)
         return empty, empty, empty
-    return stats.bootstrap_mean_interval(curves, _band_reps(cells), cells.seed, name)
+    return stats.bootstrap_mean_interval(curves, min(cells.reps, BAND_REPS), cells.seed, name)
 
 
 def _legend_label(cells: Cells, env: str, label: str) -> str:
@@ -176,7 +160,7 @@ def _frames_axis(ax: Any) -> None:
 
 
 def _env_labels(cells: Cells, env: str) -> list[str]:
-    return [label for label in cells.labels if (c := cells.get(env, label)) and c.counted]
+    return [cell.label for cell in cells.in_order([env]) if cell.counted]
 
 
 def plot_returns(cells: Cells, env: str, path: Path) -> bool:
@@ -188,13 +172,11 @@ def plot_returns(cells: Cells, env: str, path: Path) -> bool:
         return False
     colors = _colors(cells.labels)
     fig = _figure(6.0 * len(columns), 4.0)
-    axes = fig.subplots(1, len(columns), squeeze=False)[0]
-    for ax, column in zip(axes, columns, strict=True):
-        grid = grids[column]
+    for ax, column in zip(fig.subplots(1, len(columns), squeeze=False)[0], columns, strict=True):
         for label in labels:
-            curves = seed_curves(cells.get(env, label).counted, column, grid)
+            curves = seed_curves(cells.get(env, label).counted, column, grids[column])
             band = _mean_band(cells, curves, f"{env}/{label}/{column}")
-            _draw(ax, grid, band, colors[label], _legend_label(cells, env, label))
+            _draw(ax, grids[column], band, colors[label], _legend_label(cells, env, label))
         _frames_axis(ax)
         name = column.replace("_", " ")
         ax.set_ylabel(name)
@@ -218,7 +200,7 @@ def _variance_ratio_lines(cells: Cells, env: str, labels: list[str]) -> list[tup
         if not (np.isfinite(x).any() and np.isfinite(y).any()):
             continue
         name = f"{env}/{variant}/{baseline}/variance_ratio"
-        band = stats.bootstrap_ratio_interval(x, y, _band_reps(cells), cells.seed, name)
+        band = stats.bootstrap_ratio_interval(x, y, min(cells.reps, BAND_REPS), cells.seed, name)
         lines.append((variant, grid, band))
     return lines
 
@@ -227,8 +209,7 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
     """The diagnostics over frames, one panel each (panels without data are left out).
 
     The surrogate variance, which spans decades, is drawn on a log axis, and beside it each SD
-    variant's variance divided by its baseline's (1: the same variance), so that the variants can
-    be told apart from their baselines.
+    variant's variance divided by its baseline's (1: the same variance).
     """
     labels = _env_labels(cells, env)
     colors = _colors(cells.labels)
@@ -244,11 +225,10 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
                     lines.append((label, index, grid, _mean_band(cells, curves, name)))
         if lines:
             panels.append((title, scale, ylabel, lines))
-        if columns == ("surrogate_variance",):
-            ratios = _variance_ratio_lines(cells, env, labels)
-            if ratios:
-                lines = [(label, 0, grid, band) for label, grid, band in ratios]
-                panels.append((prose.VARIANCE_RATIO_TITLE, "ratio", "variant / baseline", lines))
+        ratios = _variance_ratio_lines(cells, env, labels) if title == "surrogate variance" else []
+        if ratios:
+            lines = [(label, 0, grid, band) for label, grid, band in ratios]
+            panels.append((prose.VARIANCE_RATIO_TITLE, "ratio", "variant / baseline", lines))
     if not panels:
         return False
     ncols = min(3, len(panels))
@@ -262,9 +242,8 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
         if scale == "ratio":
             ax.axhline(1.0, color="grey", linestyle=":", linewidth=1)
         for label, index, grid, band in lines:
-            style = "-" if index == 0 else "--"
             name = _legend_label(cells, env, label) if index == 0 else None
-            _draw(ax, grid, band, colors[label], name, linestyle=style)
+            _draw(ax, grid, band, colors[label], name, linestyle="-" if index == 0 else "--")
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(ylabel, fontsize=8)
         _frames_axis(ax)
@@ -290,7 +269,7 @@ def _runs_and_tasks(runs: int, tasks: int) -> str:
 def plot_aggregates(rows: list[dict[str, Any]], group: str, path: Path) -> bool:
     """IQM intervals per algorithm and probability-of-improvement intervals per pair."""
     iqm = [r for r in rows if r["group"] == group and r["metric"] == "iqm"]
-    poi = [r for r in rows if r["group"] == group and r["metric"] == "probability_of_improvement"]
+    poi = [r for r in rows if r["group"] == group and r["metric"] == POI]
     panels = [p for p in (("IQM (normalised)", iqm), ("P(X > Y)", poi)) if p[1]]
     if not panels:
         return False
@@ -309,9 +288,9 @@ def plot_aggregates(rows: list[dict[str, Any]], group: str, path: Path) -> bool:
     axes = fig.subplots(len(panels), 1, squeeze=False, height_ratios=heights)[:, 0]
     for ax, (title, panel_rows), names in zip(axes, panels, names_of, strict=True):
         y = np.arange(len(panel_rows))
-        estimate = np.array([r["estimate"] for r in panel_rows])
-        low = np.array([r["ci_low"] for r in panel_rows])
-        high = np.array([r["ci_high"] for r in panel_rows])
+        estimate, low, high = (
+            np.array([r[k] for r in panel_rows]) for k in ("estimate", "ci_low", "ci_high")
+        )
         ax.errorbar(estimate, y, xerr=[estimate - low, high - estimate], fmt="o", capsize=3)
         ax.set_yticks(y, names, fontsize=8)
         ax.invert_yaxis()
@@ -331,16 +310,15 @@ def plot_profiles(profiles: list[Profile], group: str, path: Path) -> bool:
     colors = _colors([profile.label for profile in drawn])
     fig = _figure(6.0, 4.0)
     ax = fig.subplots()
-    for profile in drawn:
-        color = colors[profile.label]
-        name = f"{profile.label} ({_runs_and_tasks(profile.n_runs, profile.n_tasks)})"
-        ax.step(profile.thresholds, profile.fraction, where="post", color=color, label=name)
+    for p in drawn:
+        name = f"{p.label} ({_runs_and_tasks(p.n_runs, p.n_tasks)})"
+        ax.step(p.thresholds, p.fraction, where="post", color=colors[p.label], label=name)
         ax.fill_between(
-            profile.thresholds,
-            profile.band_low,
-            profile.band_high,
+            p.thresholds,
+            p.band_low,
+            p.band_high,
             step="post",
-            color=color,
+            color=colors[p.label],
             alpha=0.2,
             linewidth=0,
         )
@@ -356,22 +334,22 @@ def plot_profiles(profiles: list[Profile], group: str, path: Path) -> bool:
 
 
 def write_figures(
-    cells: Cells, aggregate: list[dict[str, Any]], profiles: list[Profile], out: Path
+    cells: Cells, aggregate: pd.DataFrame, profiles: list[Profile], out: Path
 ) -> list[Path]:
     """All figures into ``out``; returns the files written."""
     out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for env in cells.envs:
-        for kind, plot in (("returns", plot_returns), ("diagnostics", plot_diagnostics)):
-            path = out / f"{slug(env)}_{kind}.png"
-            if plot(cells, env, path):
-                written.append(path)
-    for group in dict.fromkeys(r["group"] for r in aggregate):
-        path = out / f"aggregates_{slug(group)}.png"
-        if plot_aggregates(aggregate, group, path):
-            written.append(path)
-    for group in dict.fromkeys(profile.group for profile in profiles):
-        path = out / f"profiles_{slug(group)}.png"
-        if plot_profiles(profiles, group, path):
-            written.append(path)
-    return written
+    rows = records(aggregate)
+    figures = [
+        (out / f"{slug(env)}_{kind}.png", plot, cells, env)
+        for env in cells.envs
+        for kind, plot in (("returns", plot_returns), ("diagnostics", plot_diagnostics))
+    ]
+    figures += [
+        (out / f"aggregates_{slug(group)}.png", plot_aggregates, rows, group)
+        for group in dict.fromkeys(r["group"] for r in rows)
+    ]
+    figures += [
+        (out / f"profiles_{slug(group)}.png", plot_profiles, profiles, group)
+        for group in dict.fromkeys(profile.group for profile in profiles)
+    ]
+    return [path for path, plot, data, key in figures if plot(data, key, path)]

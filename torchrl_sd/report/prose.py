@@ -1,10 +1,11 @@
-"""The explanatory text of the report's Markdown files, in one place.
+"""The fixed text of the report's Markdown files and figure titles, in one place.
 
-Each constant is a paragraph or a caption; those with ``{fields}`` are filled with ``str.format``
-by the module that writes the file. Keep them in step with ``docs/reports.md``.
+Each constant is a paragraph, a caption or a title that the report files must carry (the files are
+read on their own, without the docs); those with ``{fields}`` are filled with ``str.format``. What
+the definitions mean and why is explained in ``docs/reports.md``.
 """
 
-from torchrl_sd.training.run_files import FINAL_WINDOW
+from torchrl_sd.run_schema import FINAL_WINDOW
 
 INTERVAL = (
     "`[low, high]`: the 95% bootstrap interval of the mean ({reps} replicates: the runs of the cell "
@@ -107,8 +108,6 @@ PAPER_COMPARISON = (
 PAPER_PAIRS_TITLE = "## Does sample dropout help, here and in the paper?"
 PAPER_PAIRS = "Same answer on {agree} of {total} environment/pair combinations."
 PAPER_HNS = "The paper's values are over its 49 games; ours over the games we ran."
-
-# ----------------------------------------------------------------------------- figure captions
 
 RETURNS_TITLE = "{env}: {column} (mean over seeds, 95% bootstrap band)"
 DIAGNOSTICS_TITLE = "{env}: diagnostics (mean over seeds, 95% bootstrap band; n in the legend)"

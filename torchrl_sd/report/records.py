@@ -1,10 +1,10 @@
-"""Run records: one compressed file per finished run, which the report reads like its directory.
+"""Where runs are: run directories and run records, found at any depth, and the archive.
 
-A record keeps, verbatim, the three files of a run directory that the report reads
-(``config.yaml``, ``summary.json``, ``metrics.csv``), the path the run had, and what the machine
-that wrote the record was: its CPU model, core count and platform, and the git commit of the
-checkout it was written from. Written on the machine that ran the sweep, it says which machine ran
-which runs. A record is a gzip-compressed JSON object, named ``<run>.run.json.gz``.
+A record is one compressed file per finished run that the report reads like its directory: it
+keeps, verbatim, the three files of a run directory that the report reads (``config.yaml``,
+``summary.json``, ``metrics.csv``), the path the run had, and the machine and git commit that the
+run's summary names (else those of the machine writing the record). It is a gzip-compressed JSON
+object, named ``<run>.run.json.gz``.
 """
 
 from __future__ import annotations
@@ -18,13 +18,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from torchrl_sd.training.run_files import (
+from torchrl_sd.run_schema import (
     CONFIG_FILE,
     METRICS_FILE,
     SUMMARY_FILE,
     git_commit,
     machine_description,
-    read_summary,
 )
 
 RECORD_SUFFIX = ".run.json.gz"
@@ -34,6 +33,8 @@ RECORD_VERSION = 1
 RECORD_FILES: tuple[str, ...] = (CONFIG_FILE, SUMMARY_FILE, METRICS_FILE)
 #: Above this size the archive warns: a record should stay a few hundred kB.
 RECORD_SIZE_WARNING = 500 * 1024
+#: Directories never searched for runs: Hydra's and W&B's own ``config.yaml`` live there.
+_SKIPPED_DIRS = {"wandb", "checkpoints", "__pycache__"}
 
 
 def is_record(path: str | Path) -> bool:
@@ -46,19 +47,48 @@ def is_record(path: str | Path) -> bool:
     return str(path).endswith(RECORD_SUFFIX)
 
 
+def _natural_key(path: Path) -> list:
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", str(path))]
+
+
+def find_run_dirs(root: str | Path) -> list[Path]:
+    """The runs under ``root``: run directories (holding a ``config.yaml``) and run records.
+
+    ``root`` itself when it is a run directory or a record. Searches at any depth; does not descend
+    into a run directory, hidden directories (``.hydra``) or ``wandb``/``checkpoints`` directories.
+    Sorted with numbers in numeric order.
+    """
+    root = Path(root)
+    if is_record(root):
+        return [root]
+    found = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        if CONFIG_FILE in filenames:
+            found.append(Path(dirpath))
+            dirnames[:] = []
+            continue
+        found.extend(Path(dirpath) / name for name in filenames if is_record(name))
+        dirnames[:] = [d for d in dirnames if not d.startswith(".") and d not in _SKIPPED_DIRS]
+    return sorted(found, key=_natural_key)
+
+
 def make_record(run_dir: Path) -> dict[str, Any]:
     """The record of a run directory (its files as text; a file it lacks is ``None``)."""
-    files: dict[str, str | None] = {}
-    for name in RECORD_FILES:
-        path = run_dir / name
-        files[name] = path.read_bytes().decode("utf-8", errors="replace") if path.exists() else None
-    summary = read_summary(run_dir) or {}
+    files = {
+        name: (run_dir / name).read_bytes().decode("utf-8", errors="replace")
+        if (run_dir / name).exists()
+        else None
+        for name in RECORD_FILES
+    }
+    try:
+        summary = json.loads(files[SUMMARY_FILE] or "{}")
+    except ValueError:  # a torn summary.json: the archiving machine's description instead
+        summary = {}
     return {
         "format": RECORD_FORMAT,
         "version": RECORD_VERSION,
         "source": str(run_dir),
         "files": files,
-        # where the run itself recorded them (its summary), else the archiving machine's
         "machine": summary.get("machine") or machine_description(),
         "git": summary.get("code") or git_commit(run_dir),
         "archived_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -115,8 +145,6 @@ def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int
     Raises:
         ValueError: two runs would get the same record name.
     """
-    from torchrl_sd.report.runs import find_run_dirs
-
     written, notes, names = [], [], {}
     for root in map(Path, roots):
         for run_dir in find_run_dirs(root):

@@ -1,9 +1,9 @@
-"""Finding and reading runs, tolerating bad ones: run directories and run records alike.
+"""Reading runs, tolerating bad ones: run directories and run records alike.
 
-A run is a run directory (layout: :mod:`torchrl_sd.training.run_files`) or a run record
-(:mod:`torchrl_sd.report.records`), which holds the same files and is read the same way. A run
-whose files are missing or corrupt is loaded with its ``problems`` listed instead of raising, so
-that one bad run does not stop a report.
+A run whose files are missing or corrupt is loaded with its ``problems`` listed instead of raising,
+so that one bad run does not stop a report. A run's ``config.yaml`` is read literally: an
+interpolation (``${oc.env:NAME}``, ``${other.key}``) is never resolved, as a resolver could read
+the machine the report runs on; the run's warnings name the keys that hold one.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import csv
 import io
 import json
 import math
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_sd.report.records import is_record, read_record
-from torchrl_sd.training.run_files import (
+from torchrl_sd.report.records import find_run_dirs, is_record, read_record
+from torchrl_sd.run_schema import (
     CONFIG_FILE,
     METRICS_FILE,
     SUMMARY_FILE,
@@ -29,63 +28,20 @@ from torchrl_sd.training.run_files import (
     final_return,
 )
 
-#: The baseline of each algorithm name, used when a config has no ``algo.baseline``.
-BASELINES: dict[str, str] = {
-    "ppo": "ppo",
-    "sd_ppo": "ppo",
-    "espo": "espo",
-    "sd_espo": "espo",
-    "lsd_espo": "espo",
-    "rsd_espo": "espo",
-    "espo_mb": "espo_mb",
-    "sd_espo_mb": "espo_mb",
-    "trpo": "trpo",
-    "sd_trpo": "trpo",
-}
-
 #: Environment families in the order of the report.
 FAMILIES: tuple[str, ...] = ("mujoco", "dmc", "atari")
-
-#: Directories never searched for runs: Hydra's and W&B's own ``config.yaml`` live there.
-_SKIPPED_DIRS = {"wandb", "checkpoints", "__pycache__"}
-
 #: Status of a run: its ``summary.json`` status, or ``unfinished`` (no summary.json, the run is
 #: still going or was killed), or ``invalid`` (summary.json unreadable).
 COMPLETED, FAILED, UNFINISHED, INVALID = "completed", "failed", "unfinished", "invalid"
 
 
-def _natural_key(path: Path) -> list:
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", str(path))]
-
-
-def find_run_dirs(root: str | Path) -> list[Path]:
-    """The runs under ``root``: run directories (holding a ``config.yaml``) and run records.
-
-    ``root`` itself when it is a run directory or a record. Searches at any depth; does not descend
-    into a run directory, hidden directories (``.hydra``) or ``wandb``/``checkpoints`` directories.
-    Sorted with numbers in numeric order.
-    """
-    root = Path(root)
-    if is_record(root):
-        return [root]
-    found = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        if CONFIG_FILE in filenames:
-            found.append(Path(dirpath))
-            dirnames[:] = []
-            continue
-        found.extend(Path(dirpath) / name for name in filenames if is_record(name))
-        dirnames[:] = [d for d in dirnames if not d.startswith(".") and d not in _SKIPPED_DIRS]
-    return sorted(found, key=_natural_key)
-
-
-def _nested_get(config: Any, dotted: str) -> Any:
-    node = config
+def nested_get(config: Any, dotted: str) -> Any:
+    """``config["a"]["b"]`` for ``"a.b"``; ``None`` where a key is missing."""
     for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
+        if not isinstance(config, dict) or part not in config:
             return None
-        node = node[part]
-    return node
+        config = config[part]
+    return config
 
 
 def infer_family(env_name: str) -> str:
@@ -96,9 +52,7 @@ def infer_family(env_name: str) -> str:
     """
     if env_name.startswith("ALE/") or "NoFrameskip" in env_name:
         return "atari"
-    if re.search(r"-v\d+$", env_name):
-        return "mujoco"
-    return "dmc"
+    return "mujoco" if re.search(r"-v\d+$", env_name) else "dmc"
 
 
 def default_baseline(algo: str) -> str:
@@ -107,20 +61,12 @@ def default_baseline(algo: str) -> str:
     >>> default_baseline("sd_ppo"), default_baseline("rsd_espo"), default_baseline("my_algo")
     ('ppo', 'espo', 'my_algo')
     """
-    if algo in BASELINES:
-        return BASELINES[algo]
-    for prefix in ("sd_", "lsd_", "rsd_"):
-        if algo.startswith(prefix):
-            return algo[len(prefix) :]
-    return algo
+    prefix = next((p for p in ("sd_", "lsd_", "rsd_") if algo.startswith(p)), "")
+    return algo[len(prefix) :]
 
 
 class RunFiles:
-    """The files of a run, from its directory or from its record.
-
-    Args:
-        path: a run directory or a run record.
-    """
+    """The files of a run, from its directory or from its record (``path``)."""
 
     def __init__(self, path: Path) -> None:
         self.record = read_record(path) if is_record(path) else None
@@ -129,11 +75,7 @@ class RunFiles:
         self.source = Path(self.record["source"]) if self.record else path
 
     def text(self, name: str) -> str:
-        """The text of the run's file ``name``.
-
-        Raises:
-            FileNotFoundError: the run has no such file.
-        """
+        """The text of the run's file ``name`` (``FileNotFoundError`` when it has none)."""
         if self.record is None:
             return (self.path / name).read_text()
         text = self.record.get("files", {}).get(name)
@@ -148,18 +90,23 @@ class RunFiles:
         return self.record.get("files", {}).get(name) is not None
 
 
-def load_config(text: str) -> dict[str, Any]:
-    """A run's ``config.yaml`` text as plain containers (interpolations resolved where they can be)."""
+def load_config(text: str) -> tuple[dict[str, Any], list[str]]:
+    """A run's ``config.yaml`` text as plain containers, read literally, and the dotted keys whose
+    values hold an interpolation (left unresolved, as written)."""
     from omegaconf import OmegaConf
 
-    config = OmegaConf.create(text)
-    try:
-        container = OmegaConf.to_container(config, resolve=True)
-    except Exception:  # an interpolation that cannot be resolved here (e.g. ${hydra:...})
-        container = OmegaConf.to_container(config, resolve=False)
+    container = OmegaConf.to_container(OmegaConf.create(text), resolve=False)
     if not isinstance(container, dict):
         raise ValueError("config.yaml is not a mapping")
-    return container
+
+    def interpolated(node: Any, prefix: str) -> list[str]:
+        if isinstance(node, dict):
+            return [k for key, v in node.items() for k in interpolated(v, f"{prefix}{key}.")]
+        if isinstance(node, list):
+            return [k for i, v in enumerate(node) for k in interpolated(v, f"{prefix}{i}.")]
+        return [prefix[:-1]] if isinstance(node, str) and "${" in node else []
+
+    return container, interpolated(container, "")
 
 
 def _parse_column(cells: list[str]) -> tuple[np.ndarray, int]:
@@ -170,11 +117,10 @@ def _parse_column(cells: list[str]) -> tuple[np.ndarray, int]:
         pass
     values, bad = np.full(len(cells), np.nan), 0
     for index, cell in enumerate(cells):
-        if cell.strip():
-            try:
-                values[index] = float(cell)
-            except ValueError:
-                bad += 1
+        try:
+            values[index] = float(cell) if cell.strip() else np.nan
+        except ValueError:
+            bad += 1
     return values, bad
 
 
@@ -219,7 +165,7 @@ def read_metrics_tolerant(text: str) -> tuple[dict[str, np.ndarray], list[str]]:
 
 @dataclass
 class Run:
-    """One run directory, read: what the report needs of it."""
+    """One run, read: what the report needs of it."""
 
     path: Path
     status: str
@@ -245,18 +191,13 @@ class Run:
     final_frames: float | None = None
     #: The column of the run in the tables: ``algo``, plus ``[key=value]`` for ``--group-by`` keys.
     label: str | None = None
-    #: The label of the baseline column this run's label is compared with (set by the tables).
+    #: The label of the baseline column this run's label is compared with (set by the cells).
     baseline_label: str | None = None
-
-    @property
-    def usable(self) -> bool:
-        """Whether the run has a config and a final return."""
-        return not self.problems and self.final_return is not None
 
     def counted(self, include_unfinished: bool = False) -> bool:
         """Whether the run enters means, aggregates and curves."""
         ok_status = self.status == COMPLETED or (include_unfinished and self.status == UNFINISHED)
-        return self.usable and ok_status
+        return not self.problems and self.final_return is not None and ok_status
 
     def reason_not_counted(self, include_unfinished: bool = False) -> str | None:
         """Why the run is left out, or ``None`` when it is counted."""
@@ -269,22 +210,11 @@ class Run:
             reasons.append("unfinished (no summary.json)")
         elif self.status != COMPLETED:
             reasons.append(f"status {self.status}")
-        reasons.extend(self.problems)
-        return "; ".join(reasons)
+        return "; ".join(reasons + self.problems)
 
     def column(self, name: str) -> np.ndarray:
         """A metrics column (all NaN when the run did not log it)."""
-        length = len(self.metrics.get("frames", []))
-        return self.metrics.get(name, np.full(length, np.nan))
-
-
-def _label(algo: str, config: dict[str, Any], group_by: tuple[str, ...]) -> str:
-    parts = []
-    for key in group_by:
-        value = _nested_get(config, key)
-        if value is not None:
-            parts.append(f"{key.rsplit('.', 1)[-1]}={value}")
-    return f"{algo}[{','.join(parts)}]" if parts else algo
+        return self.metrics.get(name, np.full(len(self.metrics.get("frames", [])), np.nan))
 
 
 def _read_status(run: Run, files: RunFiles) -> None:
@@ -292,12 +222,11 @@ def _read_status(run: Run, files: RunFiles) -> None:
         run.status = UNFINISHED
         return
     try:
-        summary = json.loads(files.text(SUMMARY_FILE))
-        run.status = str(summary.get("status", INVALID))
-        run.error = summary.get("error") or None
-        run.summary = summary
+        run.summary = json.loads(files.text(SUMMARY_FILE))
+        run.status = str(run.summary.get("status", INVALID))
+        run.error = run.summary.get("error") or None
     except (OSError, ValueError, AttributeError) as error:
-        run.status = INVALID
+        run.status, run.summary = INVALID, {}
         run.problems.append(f"summary.json unreadable ({type(error).__name__})")
 
 
@@ -314,24 +243,31 @@ def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
     run = Run(path=files.source, status=INVALID, record=files.record)
     _read_status(run, files)
     try:
-        run.config = load_config(files.text(CONFIG_FILE))
+        run.config, interpolated = load_config(files.text(CONFIG_FILE))
     except Exception as error:
         run.problems.append(f"config.yaml unreadable ({type(error).__name__}: {error})")
         return run
-    algo = _nested_get(run.config, "algo.name")
-    env = _nested_get(run.config, "env.name")
+    if interpolated:
+        keys = ", ".join(interpolated)
+        run.warnings.append(f"config.yaml: {keys} read literally (interpolations are not resolved)")
+    algo, env = nested_get(run.config, "algo.name"), nested_get(run.config, "env.name")
     if algo is None or env is None:
         run.problems.append("config.yaml has no algo.name or env.name")
         return run
     run.algo, run.env = str(algo), str(env)
-    run.baseline = str(_nested_get(run.config, "algo.baseline") or default_baseline(run.algo))
-    run.family = str(_nested_get(run.config, "env.family") or infer_family(run.env))
-    seed = _nested_get(run.config, "seed")
+    run.baseline = str(nested_get(run.config, "algo.baseline") or default_baseline(run.algo))
+    run.family = str(nested_get(run.config, "env.family") or infer_family(run.env))
+    seed = nested_get(run.config, "seed")
     try:
         run.seed = int(seed) if seed is not None else None
     except (TypeError, ValueError):
         run.warnings.append(f"seed {seed!r} is not an integer")
-    run.label = _label(run.algo, run.config, group_by)
+    parts = [
+        f"{key.rsplit('.', 1)[-1]}={value}"
+        for key in group_by
+        if (value := nested_get(run.config, key)) is not None
+    ]
+    run.label = f"{run.algo}[{','.join(parts)}]" if parts else run.algo
     try:
         run.metrics, warnings = read_metrics_tolerant(files.text(METRICS_FILE))
         run.warnings.extend(warnings)
@@ -364,8 +300,7 @@ def load_runs(roots: list[str | Path], group_by: tuple[str, ...] = ()) -> list[R
     seen, runs = set(), []
     for root in roots:
         for path in find_run_dirs(root):
-            resolved = path.resolve()
-            if resolved not in seen:
-                seen.add(resolved)
+            if path.resolve() not in seen:
+                seen.add(path.resolve())
                 runs.append(load_run(path, group_by))
     return runs

@@ -1,12 +1,9 @@
-"""Statistics of the report: normalisation, aggregates over tasks with rliable, bootstrap intervals.
+"""Statistics of the report: aggregates over tasks with rliable, and bootstrap intervals.
 
-The aggregate statistics over tasks (IQM, probability of improvement, performance profiles) and
-their stratified-bootstrap intervals come from rliable (Agarwal et al. 2021, the field's library);
-this module gives them the report's data shape, per task a list of run scores whose lengths may
-differ. The interval of a mean over the runs of a single task (a table cell, a point of a curve)
-is a bootstrap vectorised over replicates here, as rliable's Python loop over replicates would
-take minutes over every cell and curve of a large sweep; a test checks it agrees with rliable's.
-
+The aggregates over tasks (IQM, probability of improvement, performance profiles) and their
+stratified-bootstrap intervals are rliable's (Agarwal et al. 2021), given the report's data shape:
+per task a list of run scores, whose lengths may differ. The interval of a mean over the runs of one
+task (a table cell, a point of a curve) is the same bootstrap vectorised over the replicates here.
 Every bootstrap draws its random numbers from a seed and the name of what it estimates, so a report
 is the same every time it is written from the same runs.
 """
@@ -49,16 +46,6 @@ def min_max_normalise(values: Sequence[float], low: float, high: float) -> np.nd
     if high == low:
         raise ValueError(f"min-max normalisation needs high > low, got low = high = {low}")
     return (np.asarray(values, dtype=float) - low) / (high - low)
-
-
-def human_normalise(score: float | np.ndarray, random: float, human: float) -> float | np.ndarray:
-    """Human-normalised score ``(score - random) / (human - random)``.
-
-    Examples:
-        >>> human_normalise(14.6, -20.7, 14.6)
-        1.0
-    """
-    return (score - random) / (human - random)
 
 
 def stream_seed(seed: int, name: str) -> list[int]:
@@ -111,31 +98,20 @@ def _task_means(tasks: Sequence[np.ndarray]) -> np.ndarray:
     return np.array([[task.mean() for task in tasks]])
 
 
-def _aggregate_iqm(*tasks: np.ndarray) -> np.ndarray:
-    _, metrics = _rliable()
-    return np.array([metrics.aggregate_iqm(_pooled(tasks))])
-
-
-def _aggregate_mean_of_task_means(*tasks: np.ndarray) -> np.ndarray:
-    _, metrics = _rliable()
-    return np.array([metrics.aggregate_mean(_task_means(tasks))])
-
-
-def _aggregate_median_of_task_means(*tasks: np.ndarray) -> np.ndarray:
-    _, metrics = _rliable()
-    return np.array([metrics.aggregate_median(_task_means(tasks))])
-
-
 #: Statistics over tasks, each taking one ``(n_runs, 1)`` array per task (rliable's convention for
 #: tasks with different run counts) and returning a 1-element array. ``iqm``, ``mean`` and
 #: ``median`` pool the runs of all tasks; ``mean_of_task_means`` and ``median_of_task_means`` are
 #: rliable's mean and median, over tasks of the per-task mean.
 AGGREGATE_STATISTICS: dict[str, Callable[..., np.ndarray]] = {
-    "iqm": _aggregate_iqm,
+    "iqm": lambda *tasks: np.array([_rliable()[1].aggregate_iqm(_pooled(tasks))]),
     "mean": lambda *tasks: np.array([_pooled(tasks).mean()]),
     "median": lambda *tasks: np.array([np.median(_pooled(tasks))]),
-    "mean_of_task_means": _aggregate_mean_of_task_means,
-    "median_of_task_means": _aggregate_median_of_task_means,
+    "mean_of_task_means": lambda *tasks: np.array(
+        [_rliable()[1].aggregate_mean(_task_means(tasks))]
+    ),
+    "median_of_task_means": lambda *tasks: np.array(
+        [_rliable()[1].aggregate_median(_task_means(tasks))]
+    ),
 }
 
 

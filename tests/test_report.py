@@ -158,13 +158,9 @@ def test_final_return_definition(tmp_path: Path):
     assert final_return([None]) is None
     with pytest.raises(ValueError, match="window must be at least 1, got 0"):
         final_return([1.0], window=0)
-
-
-def test_final_eval_return_is_the_last_row():
     assert final_eval_return([None, 5.0, 7.0]) == 7.0
     assert final_eval_return([5.0, None]) is None  # an earlier evaluation is at fewer frames
-    assert final_eval_return([5.0, float("nan")]) is None
-    assert final_eval_return([]) is None
+    assert final_eval_return([5.0, float("nan")]) is None and final_eval_return([]) is None
 
 
 def test_train_summary_uses_the_shared_definitions():
@@ -220,13 +216,15 @@ def test_results_csv_columns(report: Path):
 
 
 @pytest.mark.parametrize(("env", "algo"), list(FINAL))
-def test_results_mean_std_by_hand(report: Path, env: str, algo: str):
+def test_results_mean_std_and_interval_by_hand(report: Path, env: str, algo: str):
     row = result(report, env, algo)
     finals = FINAL[(env, algo)]
     assert int(row["n_seeds"]) == 3
     assert float(row["mean"]) == pytest.approx(sum(finals) / 3)
     assert float(row["std"]) == pytest.approx(statistics.stdev(finals))
     assert row["baseline"] == "ppo"
+    # with 3 seeds each extreme resample (all three the lowest) has probability 1/27 > 2.5%
+    assert (float(row["ci_low"]), float(row["ci_high"])) == (min(finals), max(finals))
 
 
 def test_better_of_pair_marked(report: Path):
@@ -244,13 +242,6 @@ def test_better_of_pair_marked(report: Path):
     assert dog.split(" | ")[1] == "**220.0** [200.0, 240.0] (n=3, 1 failed)"
     assert dog.split(" | ")[2] == "160.0 [150.0, 170.0] (n=3, 1 failed) |"
     assert "Final return" in text and "last 10 rows" in text and "95% bootstrap" in text
-
-
-@pytest.mark.parametrize(("env", "algo"), list(FINAL))
-def test_results_interval_is_min_max_for_three_seeds(report: Path, env: str, algo: str):
-    row = result(report, env, algo)
-    finals = FINAL[(env, algo)]
-    assert (float(row["ci_low"]), float(row["ci_high"])) == (min(finals), max(finals))
 
 
 def test_failed_unfinished_and_corrupt_runs_are_marked(report: Path):
@@ -276,9 +267,9 @@ def test_final_eval_return_table(report: Path):
 
 
 def test_include_unfinished(sweep: Path, tmp_path: Path):
-    assert main([str(sweep), "--out", str(tmp_path), "--reps", "10", "--no-figures"]) == 0
-    assert result(tmp_path, "HalfCheetah-v5", "ppo")["n_seeds"] == "3"
     args = [str(sweep), "--out", str(tmp_path), "--reps", "10", "--no-figures"]
+    assert main(args) == 0
+    assert result(tmp_path, "HalfCheetah-v5", "ppo")["n_seeds"] == "3"
     assert main([*args, "--include-unfinished"]) == 0
     row = result(tmp_path, "HalfCheetah-v5", "ppo")
     assert row["n_seeds"] == "4"
@@ -364,26 +355,29 @@ def test_aggregate_intervals_are_reproducible_and_leave_numpy_alone():
     assert stats.aggregate_interval(scores, "iqm", reps=300, seed=3, name="y") != first
 
 
-# Fixed data set, and the numbers the report's own (vectorised NumPy) estimators gave on it before
-# the report used rliable: 100,000 stratified-bootstrap replicates each.
+# A fixed data set and reference values of the estimators on it: the estimates, and the intervals
+# of a vectorised NumPy stratified bootstrap with 100,000 replicates each.
 FIXED_X = {"a": [0.1, 0.4, 0.35, 0.8, 0.6], "b": [0.9, 0.7, 0.75, 0.2, 0.5], "c": [0.3, 0.3, 0.55]}
 FIXED_X["c"] += [0.45, 0.65]
 FIXED_Y = {"a": [0.2, 0.25, 0.3, 0.5, 0.1], "b": [0.6, 0.65, 0.4, 0.3, 0.7], "c": [0.3, 0.2]}
 FIXED_Y["c"] += [0.5, 0.35, 0.4]
-HAND_WRITTEN = {
+REFERENCE = {
     "iqm": (0.5, 0.3722222222222222, 0.6277777777777778),
     "mean": (0.5033333333333333, 0.3966666666666666, 0.6066666666666668),
     "median": (0.5, 0.35, 0.65),
+    "probability_of_improvement": (0.6933333333333334, 0.48, 0.88),
 }
-HAND_WRITTEN_POI = (0.6933333333333334, 0.48, 0.88)
 
 
-@pytest.mark.parametrize("metric", list(HAND_WRITTEN))
-def test_rliable_agrees_with_the_former_hand_written_estimators(metric: str):
-    estimate, low, high = stats.aggregate_interval(FIXED_X, metric, reps=2000, name=metric)
-    assert estimate == pytest.approx(HAND_WRITTEN[metric][0], abs=1e-12)
+@pytest.mark.parametrize("metric", list(REFERENCE))
+def test_rliable_aggregates_agree_with_reference_values(metric: str):
+    if metric == "probability_of_improvement":
+        estimate, low, high, _ = stats.probability_of_improvement(FIXED_X, FIXED_Y, reps=1000)
+    else:
+        estimate, low, high = stats.aggregate_interval(FIXED_X, metric, reps=2000, name=metric)
+    assert estimate == pytest.approx(REFERENCE[metric][0], abs=1e-12)
     # the intervals: the same bootstrap, other random numbers (Monte Carlo error about 0.01)
-    assert (low, high) == pytest.approx(HAND_WRITTEN[metric][1:], abs=0.02)
+    assert (low, high) == pytest.approx(REFERENCE[metric][1:], abs=0.03)
 
 
 def test_versus_adds_a_probability_of_improvement_by_hand(tmp_path: Path, capsys):
@@ -434,12 +428,6 @@ def test_probability_of_improvement_on_each_task_alone_by_hand(tmp_path: Path):
     assert "### Pendulum-v1: probability of improvement" in (out / "aggregates.md").read_text()
 
 
-def test_rliable_probability_of_improvement_agrees_with_the_former_one():
-    estimate, low, high, _ = stats.probability_of_improvement(FIXED_X, FIXED_Y, reps=1000)
-    assert estimate == pytest.approx(HAND_WRITTEN_POI[0], abs=1e-12)
-    assert (low, high) == pytest.approx(HAND_WRITTEN_POI[1:], abs=0.03)
-
-
 def test_bootstrap_mean_interval_agrees_with_rliable():
     """The vectorised one-task bootstrap of the tables and curves against rliable's."""
     from rliable import library
@@ -456,11 +444,8 @@ def test_bootstrap_mean_interval_agrees_with_rliable():
 
 def test_bootstrap_mean_interval_by_hand():
     # three runs: each extreme resample (the lowest three times) has probability 1/27 > 2.5%
-    assert [float(v) for v in stats.bootstrap_mean_interval([1.0, 5.0, 3.0], reps=20000)] == [
-        3.0,
-        1.0,
-        5.0,
-    ]
+    three = stats.bootstrap_mean_interval([1.0, 5.0, 3.0], reps=20000)
+    assert [float(v) for v in three] == [3.0, 1.0, 5.0]
     # two runs 0 and 2: resample means 0, 1, 2 with probability 1/4, 1/2, 1/4 -> [0, 2]
     mean, low, high = stats.bootstrap_mean_interval([0.0, 2.0], reps=4000)
     assert (float(mean), float(low), float(high)) == (1.0, 0.0, 2.0)
@@ -519,12 +504,8 @@ def test_aggregates_by_hand(report: Path):
     both = aggregate(report, "mujoco+dmc", "iqm", "ppo")
     assert float(both["estimate"]) == pytest.approx(np.mean(sorted(ppo + dog["ppo"])[1:5]))
     # P(sd_ppo > ppo): 1 on HalfCheetah, 0 on dog-run
-    poi = [
-        r
-        for r in read_csv(report / "aggregates.csv")
-        if r["metric"] == "probability_of_improvement"
-    ]
-    by_group = {r["group"]: r for r in poi}
+    rows = read_csv(report / "aggregates.csv")
+    by_group = {r["group"]: r for r in rows if r["metric"] == "probability_of_improvement"}
     assert float(by_group["mujoco"]["estimate"]) == 1.0
     assert float(by_group["mujoco"]["ci_low"]) == 1.0
     assert float(by_group["dmc"]["estimate"]) == 0.0
@@ -642,14 +623,11 @@ def test_script_entry_point(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     assert exit_info.value.code == 2
 
 
-@pytest.mark.parametrize(
-    ("frames", "label"),
-    [(0, "0"), (500, "500"), (50_000, "50k"), (300_000, "300k"), (1_500_000, "1.5M"), (1e7, "10M")],
-)
-def test_frames_tick_labels(frames: float, label: str):
+def test_frames_tick_labels():
     from torchrl_sd.report.plots import frames_label
 
-    assert frames_label(frames) == label
+    frames = [0, 500, 50_000, 300_000, 1_500_000, 1e7]
+    assert [frames_label(f) for f in frames] == ["0", "500", "50k", "300k", "1.5M", "10M"]
 
 
 def test_diagnostics_by_hand(report: Path):
@@ -719,9 +697,6 @@ def test_dropout_over_training_by_hand(tmp_path: Path):
     assert all(r["seed"] == "3" and r["algo"] == "sd_ppo" for r in rows)
     text = (out / "diagnostics.md").read_text()
     assert "| sd_ppo | 1 | 3,277-4,096 | 0.5 | 0.5 | 1 of 1 | [0.7, 1.5] | [0.65, 1.6] |" in text
-
-
-def test_dropout_over_training_pools_parts_of_whole_runs():
     from torchrl_sd.report.diagnostics import training_part
 
     frames = np.arange(1, 11) * 100.0

@@ -207,64 +207,46 @@ def rebuild_report(out: Path) -> dict[str, object]:
     return write_report(**report_arguments(out))
 
 
-def rebuild_main(argv: Sequence[str]) -> int:
-    """``report rebuild OUT...``; returns the exit status (2 for bad input)."""
-    args = build_parser(REBUILD_COMMAND).parse_args(argv)
-    try:  # every report's arguments first: a bad one stops before any is written
-        arguments = [report_arguments(Path(out)) for out in args.reports]
-    except ValueError as error:
-        print(f"report {REBUILD_COMMAND}: error: {error}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    for out, report in zip(args.reports, arguments, strict=True):
-        summary = write_report(**report)
-        for warning in summary["warnings"]:
-            print(f"report {REBUILD_COMMAND}: warning: {warning}", file=sys.stderr)
-        print(
-            f"report {REBUILD_COMMAND}: {out}: {summary['runs']} runs, {summary['counted']} "
-            f"counted; wrote {len(summary['files'])} files"
-        )
-    return 0
-
-
-def archive_main(argv: Sequence[str]) -> int:
-    """``report archive DIR... --to RECORDS``; returns the exit status (2 for bad input)."""
-    args = build_parser(ARCHIVE_COMMAND).parse_args(argv)
-    problem = _bad_input(args.dirs)
-    if problem:
-        print(f"report {ARCHIVE_COMMAND}: error: {problem}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    try:
-        written, notes = archive(args.dirs, args.to)
-    except ValueError as error:
-        print(f"report {ARCHIVE_COMMAND}: error: {error}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    for note in notes:
-        print(f"report {ARCHIVE_COMMAND}: note: {note}", file=sys.stderr)
-    total = sum(size for _, size in written)
-    largest = max((size for _, size in written), default=0)
-    print(
-        f"report {ARCHIVE_COMMAND}: {len(written)} records, {total / 1024:.0f} kB "
-        f"(largest {largest / 1024:.0f} kB), in {args.to}"
-    )
-    return 0
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the report (or ``archive``); returns the exit status (2 for bad input)."""
+    """Run the report (or ``archive``, or ``rebuild``); returns the exit status (2: bad input)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == [ARCHIVE_COMMAND]:
-        return archive_main(argv[1:])
-    if argv[:1] == [REBUILD_COMMAND]:
-        return rebuild_main(argv[1:])
-    args = build_parser().parse_args(argv)
-    problem = _bad_input(args.dirs)
-    if problem:
-        print(f"report: error: {problem}", file=sys.stderr)
+    command = argv[0] if argv[:1] in ([ARCHIVE_COMMAND], [REBUILD_COMMAND]) else None
+    args = build_parser(command).parse_args(argv[command is not None :])
+    prog = "report" if command is None else f"report {command}"
+
+    def say(kind: str, texts: Sequence[str]) -> None:
+        for text in texts:
+            print(f"{prog}: {kind}: {text}", file=sys.stderr)
+
+    try:
+        if command == REBUILD_COMMAND:  # every report's arguments first: a bad one stops all
+            reports = [report_arguments(Path(out)) for out in args.reports]
+        elif problem := _bad_input(args.dirs):
+            raise ValueError(problem)
+        elif command == ARCHIVE_COMMAND:
+            written, notes = archive(args.dirs, args.to)
+    except ValueError as error:
+        say("error", [str(error)])
         return EXIT_BAD_INPUT
+    if command == ARCHIVE_COMMAND:
+        say("note", notes)
+        sizes = [size for _, size in written]
+        print(
+            f"{prog}: {len(written)} records, {sum(sizes) / 1024:.0f} kB "
+            f"(largest {max(sizes, default=0) / 1024:.0f} kB), in {args.to}"
+        )
+        return 0
+    if command == REBUILD_COMMAND:
+        for out, report in zip(args.reports, reports, strict=True):
+            summary = write_report(**report)
+            say("warning", summary["warnings"])
+            print(
+                f"{prog}: {out}: {summary['runs']} runs, {summary['counted']} counted; "
+                f"wrote {len(summary['files'])} files"
+            )
+        return 0
     first = Path(args.dirs[0])
-    out = (
-        args.out if args.out is not None else (first if first.is_dir() else first.parent) / "report"
-    )
+    out = args.out or (first if first.is_dir() else first.parent) / "report"
     summary = write_report(
         args.dirs,
         out,
@@ -275,11 +257,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         figures=not args.no_figures,
         versus=args.versus,
     )
-    for warning in summary["warnings"]:
-        print(f"report: warning: {warning}", file=sys.stderr)
-    left_out = summary["runs"] - summary["counted"]
+    say("warning", summary["warnings"])
     print(
-        f"report: {summary['runs']} runs, {summary['counted']} counted, {left_out} left out "
-        f"(see results.md); wrote {len(summary['files'])} files to {out}"
+        f"{prog}: {summary['runs']} runs, {summary['counted']} counted, "
+        f"{summary['runs'] - summary['counted']} left out (see results.md); "
+        f"wrote {len(summary['files'])} files to {out}"
     )
     return 0

@@ -98,6 +98,18 @@ def _task_means(tasks: Sequence[np.ndarray]) -> np.ndarray:
     return np.array([[task.mean() for task in tasks]])
 
 
+def _rliable_interval(
+    tasks: list[np.ndarray], statistic: Callable[..., np.ndarray], reps: int, seed: int, name: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """rliable's estimate of ``statistic`` over ``tasks`` and its stratified-bootstrap interval
+    (``(2, ...)``), its resampling seeded with ``seed`` and ``name``."""
+    with seeded_global_numpy(seed, name):
+        estimates, intervals = _rliable()[0].get_interval_estimates(
+            {name: tasks}, statistic, reps=reps, confidence_interval_size=CONFIDENCE
+        )
+    return np.asarray(estimates[name]), np.asarray(intervals[name])
+
+
 #: Statistics over tasks, each taking one ``(n_runs, 1)`` array per task (rliable's convention for
 #: tasks with different run counts) and returning a 1-element array. ``iqm``, ``mean`` and
 #: ``median`` pool the runs of all tasks; ``mean_of_task_means`` and ``median_of_task_means`` are
@@ -147,26 +159,13 @@ def aggregate_interval(
         >>> aggregate_interval({"a": [0.0, 0.0, 0.0], "b": [1.0]}, "mean", reps=100)
         (0.25, 0.25, 0.25)
     """
-    library, _ = _rliable()
     if statistic not in AGGREGATE_STATISTICS:
         raise ValueError(f"unknown statistic {statistic!r}: one of {sorted(AGGREGATE_STATISTICS)}")
     tasks = _task_arrays(scores)
-    with seeded_global_numpy(seed, name):
-        estimates, intervals = library.get_interval_estimates(
-            {name: tasks},
-            AGGREGATE_STATISTICS[statistic],
-            reps=reps,
-            confidence_interval_size=CONFIDENCE,
-        )
-    low, high = np.asarray(intervals[name]).ravel()
-    return float(estimates[name][0]), float(low), float(high)
-
-
-def _common_tasks(x: Mapping[str, Sequence[float]], y: Mapping[str, Sequence[float]]) -> list[str]:
-    tasks = [task for task in x if task in y and len(x[task]) and len(y[task])]
-    if not tasks:
-        raise ValueError(f"no task with scores for both: {sorted(x)} and {sorted(y)}")
-    return tasks
+    estimate, (low, high) = _rliable_interval(
+        tasks, AGGREGATE_STATISTICS[statistic], reps, seed, name
+    )
+    return float(estimate[0]), float(low[0]), float(high[0])
 
 
 def probability_of_improvement(
@@ -200,8 +199,10 @@ def probability_of_improvement(
         >>> probability_of_improvement({"a": [3.0, 4.0]}, {"a": [1.0, 3.0]}, reps=10)[0]
         0.875
     """
-    library, metrics = _rliable()
-    tasks = _common_tasks(x, y)
+    metrics = _rliable()[1]
+    tasks = [task for task in x if task in y and len(x[task]) and len(y[task])]
+    if not tasks:
+        raise ValueError(f"no task with scores for both: {sorted(x)} and {sorted(y)}")
     xs = [np.asarray(x[t], dtype=float).reshape(-1, 1) for t in tasks]
     ys = [np.asarray(y[t], dtype=float).reshape(-1, 1) for t in tasks]
     count = len(tasks)
@@ -212,12 +213,8 @@ def probability_of_improvement(
         ]
         return np.array([np.mean(per_task)])
 
-    with seeded_global_numpy(seed, name):
-        estimates, intervals = library.get_interval_estimates(
-            {name: xs + ys}, average, reps=reps, confidence_interval_size=CONFIDENCE
-        )
-    low, high = np.asarray(intervals[name]).ravel()
-    return float(estimates[name][0]), float(low), float(high), count
+    estimate, (low, high) = _rliable_interval(xs + ys, average, reps, seed, name)
+    return float(estimate[0]), float(low[0]), float(high[0]), count
 
 
 def performance_profile(
@@ -251,19 +248,14 @@ def performance_profile(
         >>> performance_profile({"a": [0.2, 0.8]}, np.array([0.0, 0.5, 1.0]), reps=10)[0].tolist()
         [1.0, 0.5, 0.0]
     """
-    library, _ = _rliable()
     tasks = _task_arrays(scores)
     taus = np.asarray(thresholds, dtype=float)
 
     def profile(*arrays: np.ndarray) -> np.ndarray:
         return np.mean([(task > taus[None, :]).mean(axis=0) for task in arrays], axis=0)
 
-    with seeded_global_numpy(seed, name):
-        estimates, intervals = library.get_interval_estimates(
-            {name: tasks}, profile, reps=reps, confidence_interval_size=CONFIDENCE
-        )
-    band = np.asarray(intervals[name])
-    return np.asarray(estimates[name]), band[0], band[1]
+    estimate, band = _rliable_interval(tasks, profile, reps, seed, name)
+    return estimate, band[0], band[1]
 
 
 def bootstrap_mean_interval(

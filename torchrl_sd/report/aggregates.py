@@ -192,7 +192,7 @@ def _interval(metric: str, percent: bool = False) -> Any:
 
 #: The tables of ``aggregates.md``: a group's metrics per algorithm (its rows by metric), the
 #: Atari human-normalised scores, and the probabilities of improvement (one row each).
-GROUP_SPEC = {
+GROUP_TABLE = {
     "algo": lambda m: m["iqm"]["algo"],
     "tasks": lambda m: str(m["iqm"]["n_tasks"]),
     "runs": lambda m: str(m["iqm"]["n_runs"]),
@@ -200,14 +200,14 @@ GROUP_SPEC = {
     "mean [95% CI]": _interval("mean"),
     "median [95% CI]": _interval("median"),
 }
-HNS_SPEC = {
+HNS_TABLE = {
     "algo": lambda m: m["hns_mean"]["algo"],
     "games": lambda m: str(m["hns_mean"]["n_tasks"]),
     "runs": lambda m: str(m["hns_mean"]["n_runs"]),
     "mean HNS [95% CI]": _interval("hns_mean", percent=True),
     "median HNS [95% CI]": _interval("hns_median", percent=True),
 }
-POI_SPEC = {
+POI_TABLE = {
     "pair": lambda r: f"P({r['algo']} > {r['baseline']})",
     "tasks": lambda r: str(r["n_tasks"]),
     "runs": lambda r: str(r["n_runs"]),
@@ -228,13 +228,13 @@ def render_aggregates(table: pd.DataFrame, notes: list[str], reps: int, seed: in
         metrics = pd.DataFrame(list(by_algo.values()))
         if by_algo:
             normalisation = next(iter(by_algo.values()))["iqm"]["normalisation"]
-            lines += ["", f"## {group}: {normalisation}", "", markdown(metrics, GROUP_SPEC)]
+            lines += ["", f"## {group}: {normalisation}", "", markdown(metrics, GROUP_TABLE)]
             if group == "atari":
                 lines += ["", prose.AGGREGATES_HNS_TITLE, "", prose.AGGREGATES_HNS, ""]
-                lines.append(markdown(metrics, HNS_SPEC))
+                lines.append(markdown(metrics, HNS_TABLE))
         poi = table[(table["group"] == group) & (table["metric"] == POI)]
         if len(poi):
-            lines += ["", f"### {group}: probability of improvement", "", markdown(poi, POI_SPEC)]
+            lines += ["", f"### {group}: probability of improvement", "", markdown(poi, POI_TABLE)]
     if not len(table):
         lines += ["", prose.AGGREGATES_NONE]
     if notes:

@@ -1,12 +1,9 @@
-"""Statistics of the report: normalisation, aggregates over tasks with rliable, bootstrap intervals.
+"""Statistics of the report: aggregates over tasks with rliable, and bootstrap intervals.
 
-The aggregate statistics over tasks (IQM, probability of improvement, performance profiles) and
-their stratified-bootstrap intervals come from rliable (Agarwal et al. 2021, the field's library);
-this module gives them the report's data shape, per task a list of run scores whose lengths may
-differ. The interval of a mean over the runs of a single task (a table cell, a point of a curve)
-is a bootstrap vectorised over replicates here, as rliable's Python loop over replicates would
-take minutes over every cell and curve of a large sweep; a test checks it agrees with rliable's.
-
+The aggregates over tasks (IQM, probability of improvement, performance profiles) and their
+stratified-bootstrap intervals are rliable's (Agarwal et al. 2021), given the report's data shape:
+per task a list of run scores, whose lengths may differ. The interval of a mean over the runs of one
+task (a table cell, a point of a curve) is the same bootstrap vectorised over the replicates here.
 Every bootstrap draws its random numbers from a seed and the name of what it estimates, so a report
 is the same every time it is written from the same runs.
 """
@@ -49,16 +46,6 @@ def min_max_normalise(values: Sequence[float], low: float, high: float) -> np.nd
     if high == low:
         raise ValueError(f"min-max normalisation needs high > low, got low = high = {low}")
     return (np.asarray(values, dtype=float) - low) / (high - low)
-
-
-def human_normalise(score: float | np.ndarray, random: float, human: float) -> float | np.ndarray:
-    """Human-normalised score ``(score - random) / (human - random)``.
-
-    Examples:
-        >>> human_normalise(14.6, -20.7, 14.6)
-        1.0
-    """
-    return (score - random) / (human - random)
 
 
 def stream_seed(seed: int, name: str) -> list[int]:
@@ -111,19 +98,16 @@ def _task_means(tasks: Sequence[np.ndarray]) -> np.ndarray:
     return np.array([[task.mean() for task in tasks]])
 
 
-def _aggregate_iqm(*tasks: np.ndarray) -> np.ndarray:
-    _, metrics = _rliable()
-    return np.array([metrics.aggregate_iqm(_pooled(tasks))])
-
-
-def _aggregate_mean_of_task_means(*tasks: np.ndarray) -> np.ndarray:
-    _, metrics = _rliable()
-    return np.array([metrics.aggregate_mean(_task_means(tasks))])
-
-
-def _aggregate_median_of_task_means(*tasks: np.ndarray) -> np.ndarray:
-    _, metrics = _rliable()
-    return np.array([metrics.aggregate_median(_task_means(tasks))])
+def _rliable_interval(
+    tasks: list[np.ndarray], statistic: Callable[..., np.ndarray], reps: int, seed: int, name: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """rliable's estimate of ``statistic`` over ``tasks`` and its stratified-bootstrap interval
+    (``(2, ...)``), its resampling seeded with ``seed`` and ``name``."""
+    with seeded_global_numpy(seed, name):
+        estimates, intervals = _rliable()[0].get_interval_estimates(
+            {name: tasks}, statistic, reps=reps, confidence_interval_size=CONFIDENCE
+        )
+    return np.asarray(estimates[name]), np.asarray(intervals[name])
 
 
 #: Statistics over tasks, each taking one ``(n_runs, 1)`` array per task (rliable's convention for
@@ -131,11 +115,15 @@ def _aggregate_median_of_task_means(*tasks: np.ndarray) -> np.ndarray:
 #: ``median`` pool the runs of all tasks; ``mean_of_task_means`` and ``median_of_task_means`` are
 #: rliable's mean and median, over tasks of the per-task mean.
 AGGREGATE_STATISTICS: dict[str, Callable[..., np.ndarray]] = {
-    "iqm": _aggregate_iqm,
+    "iqm": lambda *tasks: np.array([_rliable()[1].aggregate_iqm(_pooled(tasks))]),
     "mean": lambda *tasks: np.array([_pooled(tasks).mean()]),
     "median": lambda *tasks: np.array([np.median(_pooled(tasks))]),
-    "mean_of_task_means": _aggregate_mean_of_task_means,
-    "median_of_task_means": _aggregate_median_of_task_means,
+    "mean_of_task_means": lambda *tasks: np.array(
+        [_rliable()[1].aggregate_mean(_task_means(tasks))]
+    ),
+    "median_of_task_means": lambda *tasks: np.array(
+        [_rliable()[1].aggregate_median(_task_means(tasks))]
+    ),
 }
 
 
@@ -171,26 +159,13 @@ def aggregate_interval(
         >>> aggregate_interval({"a": [0.0, 0.0, 0.0], "b": [1.0]}, "mean", reps=100)
         (0.25, 0.25, 0.25)
     """
-    library, _ = _rliable()
     if statistic not in AGGREGATE_STATISTICS:
         raise ValueError(f"unknown statistic {statistic!r}: one of {sorted(AGGREGATE_STATISTICS)}")
     tasks = _task_arrays(scores)
-    with seeded_global_numpy(seed, name):
-        estimates, intervals = library.get_interval_estimates(
-            {name: tasks},
-            AGGREGATE_STATISTICS[statistic],
-            reps=reps,
-            confidence_interval_size=CONFIDENCE,
-        )
-    low, high = np.asarray(intervals[name]).ravel()
-    return float(estimates[name][0]), float(low), float(high)
-
-
-def _common_tasks(x: Mapping[str, Sequence[float]], y: Mapping[str, Sequence[float]]) -> list[str]:
-    tasks = [task for task in x if task in y and len(x[task]) and len(y[task])]
-    if not tasks:
-        raise ValueError(f"no task with scores for both: {sorted(x)} and {sorted(y)}")
-    return tasks
+    estimate, (low, high) = _rliable_interval(
+        tasks, AGGREGATE_STATISTICS[statistic], reps, seed, name
+    )
+    return float(estimate[0]), float(low[0]), float(high[0])
 
 
 def probability_of_improvement(
@@ -224,8 +199,10 @@ def probability_of_improvement(
         >>> probability_of_improvement({"a": [3.0, 4.0]}, {"a": [1.0, 3.0]}, reps=10)[0]
         0.875
     """
-    library, metrics = _rliable()
-    tasks = _common_tasks(x, y)
+    metrics = _rliable()[1]
+    tasks = [task for task in x if task in y and len(x[task]) and len(y[task])]
+    if not tasks:
+        raise ValueError(f"no task with scores for both: {sorted(x)} and {sorted(y)}")
     xs = [np.asarray(x[t], dtype=float).reshape(-1, 1) for t in tasks]
     ys = [np.asarray(y[t], dtype=float).reshape(-1, 1) for t in tasks]
     count = len(tasks)
@@ -236,12 +213,8 @@ def probability_of_improvement(
         ]
         return np.array([np.mean(per_task)])
 
-    with seeded_global_numpy(seed, name):
-        estimates, intervals = library.get_interval_estimates(
-            {name: xs + ys}, average, reps=reps, confidence_interval_size=CONFIDENCE
-        )
-    low, high = np.asarray(intervals[name]).ravel()
-    return float(estimates[name][0]), float(low), float(high), count
+    estimate, (low, high) = _rliable_interval(xs + ys, average, reps, seed, name)
+    return float(estimate[0]), float(low[0]), float(high[0]), count
 
 
 def performance_profile(
@@ -275,19 +248,14 @@ def performance_profile(
         >>> performance_profile({"a": [0.2, 0.8]}, np.array([0.0, 0.5, 1.0]), reps=10)[0].tolist()
         [1.0, 0.5, 0.0]
     """
-    library, _ = _rliable()
     tasks = _task_arrays(scores)
     taus = np.asarray(thresholds, dtype=float)
 
     def profile(*arrays: np.ndarray) -> np.ndarray:
         return np.mean([(task > taus[None, :]).mean(axis=0) for task in arrays], axis=0)
 
-    with seeded_global_numpy(seed, name):
-        estimates, intervals = library.get_interval_estimates(
-            {name: tasks}, profile, reps=reps, confidence_interval_size=CONFIDENCE
-        )
-    band = np.asarray(intervals[name])
-    return np.asarray(estimates[name]), band[0], band[1]
+    estimate, band = _rliable_interval(tasks, profile, reps, seed, name)
+    return estimate, band[0], band[1]
 
 
 def bootstrap_mean_interval(

@@ -948,6 +948,34 @@ def test_a_committed_report_rebuilds_from_its_records(report_dir: str, tmp_path:
     (tmp_path / "results.md").write_text(results.render_results(cells, runs))
     text = diagnostics.render_diagnostics(diagnostic, over_training, arguments["reps"])
     (tmp_path / "diagnostics.md").write_text(text)
-    for name in [*tables, "results.md", "diagnostics.md"]:
+    for name in tables:
+        assert_same_csv(tmp_path / name, DOCS_RESULTS / report_dir / name)
+    for name in ("results.md", "diagnostics.md"):
         expected = (DOCS_RESULTS / report_dir / name).read_text()
         assert (tmp_path / name).read_text() == expected, name
+
+
+def assert_same_csv(rebuilt: Path, committed: Path) -> None:
+    """The same cells; numbers equal to 12 significant digits.
+
+    A full-precision float written on one CPU can differ from another's in its last digit (libm
+    and SIMD kernels round differently), which says nothing about the report; any change of
+    method or input moves far more digits than that.
+    """
+    import csv
+    import math
+
+    rows = [list(csv.reader(path.open(newline=""))) for path in (rebuilt, committed)]
+    assert [len(r) for r in rows[0]] == [len(r) for r in rows[1]], committed.name
+    for new_row, old_row in zip(*rows, strict=True):
+        for new, old in zip(new_row, old_row, strict=True):
+            try:
+                numbers = float(new), float(old)
+            except ValueError:
+                assert new == old, (committed.name, new, old)
+                continue
+            assert math.isclose(*numbers, rel_tol=1e-12, abs_tol=1e-300) or new == old, (
+                committed.name,
+                new,
+                old,
+            )

@@ -195,6 +195,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         episode_returns = batch["next", "episode_return"][done]
         if episode_returns.numel():
             recent_return = episode_returns.mean().item()
+        averages |= {
+            column: averages[key] for column, key in KEPT_COLUMNS.items() if key in averages
+        }
         row = {key: averages[key] for key in averages if key in METRIC_COLUMNS} | row
         row.update(
             iteration=iteration,
@@ -241,6 +244,16 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
+
+#: The columns that hold the kept samples' statistic, from the loss output that names it so
+#: (``clip_fraction`` and ``ESS`` of the loss output are TorchRL's, over every sample).
+KEPT_COLUMNS = {
+    "clip_fraction": "kept_clip_fraction",
+    "ESS": "kept_ESS",
+    "surrogate_variance": "kept_surrogate_variance",
+    "ratio_max": "kept_ratio_max",
+    "ratio_min": "kept_ratio_min",
+}
 
 #: The ratio statistics that ``diagnostics.after_step=true`` logs after the step, as ``<key>_after``.
 AFTER_STEP_KEYS = ("ratio_max", "ratio_min", "ratio_deviation")

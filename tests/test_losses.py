@@ -88,20 +88,33 @@ def test_sd_ppo_matches_hand_equations(distribution, side):
     r = ratio.detach()
     kept_gain = gain.detach()[keep]
     torch.testing.assert_close(out["kept_fraction"], keep.float().mean())
-    torch.testing.assert_close(out["ratio_max"], r[keep].max())
-    torch.testing.assert_close(out["ratio_min"], r[keep].min())
+    torch.testing.assert_close(out["kept_ratio_max"], r[keep].max())
+    torch.testing.assert_close(out["kept_ratio_min"], r[keep].min())
     torch.testing.assert_close(out["ratio_mean_bias"], r.mean() - 1)
     torch.testing.assert_close(out["ratio_deviation"], (r - 1).abs().mean())
     torch.testing.assert_close(
-        out["surrogate_variance"],
+        out["kept_surrogate_variance"],
         (kept_gain**2).mean() - kept_gain.mean() ** 2,
         atol=1e-5,
         rtol=1e-4,
     )
     kept_r = r[keep]
-    torch.testing.assert_close(out["ESS"], kept_r.sum() ** 2 / (kept_r.numel() * (kept_r**2).sum()))
-    clipped = ((r < 1 - EPS) | (r > 1 + EPS))[keep].float().mean()
-    torch.testing.assert_close(out["clip_fraction"], clipped)
+    kept_ess = kept_r.sum() ** 2 / (kept_r.numel() * (kept_r**2).sum())
+    torch.testing.assert_close(out["kept_ESS"], kept_ess)
+    clipped = (r < 1 - EPS) | (r > 1 + EPS)
+    torch.testing.assert_close(out["kept_clip_fraction"], clipped[keep].float().mean())
+    # TorchRL's statistics keep TorchRL's meaning under dropout: over every sample
+    torch.testing.assert_close(out["ESS"], r.sum() ** 2 / (r.numel() * (r**2).sum()))
+    torch.testing.assert_close(out["clip_fraction"], clipped.float().mean())
+    torch.testing.assert_close(out["max_ratio"], r.max())
+    torch.testing.assert_close(out["mean_ratio"], r.mean())
+    # the former names, kept as aliases
+    for alias, name in {
+        "ratio_max": "kept_ratio_max",
+        "ratio_min": "kept_ratio_min",
+        "surrogate_variance": "kept_surrogate_variance",
+    }.items():
+        assert torch.equal(out[alias], out[name]), alias
 
 
 @pytest.mark.parametrize("side", ["both", "left", "right"])
@@ -322,7 +335,8 @@ def test_every_sample_dropped_skip_gives_exact_zero(loss_class):
     for g in grads(out["loss_objective"] + out["loss_critic"] + out["loss_entropy"], modules):
         assert torch.equal(g, torch.zeros_like(g))
     for key, value in out.items():
-        if key not in ("ratio_max", "ratio_min"):  # +-inf over an empty set, by definition
+        # +-inf over an empty set, by definition
+        if key not in ("ratio_max", "ratio_min", "kept_ratio_max", "kept_ratio_min"):
             assert torch.isfinite(value).all(), key
 
 
@@ -449,6 +463,11 @@ def test_output_keys_are_declared():
     assert set(loss.out_keys) <= set(out.keys())
     for key in (
         "kept_fraction",
+        "kept_surrogate_variance",
+        "kept_ratio_max",
+        "kept_ratio_min",
+        "kept_ESS",
+        "kept_clip_fraction",
         "surrogate_variance",
         "ratio_max",
         "ratio_min",

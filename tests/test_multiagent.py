@@ -121,9 +121,10 @@ def test_per_agent_dropout_matches_hand_equations(loss_name):
     torch.testing.assert_close(loss.dropout_mask(batch), keep)
     torch.testing.assert_close(out["kept_fraction"], keep.float().mean())
     r = ratio.detach()
-    torch.testing.assert_close(out["ratio_max"], r[keep].max())
-    clipped = ((r < 1 - EPS) | (r > 1 + EPS))[keep].float().mean()
-    torch.testing.assert_close(out["clip_fraction"], clipped)
+    torch.testing.assert_close(out["kept_ratio_max"], r[keep].max())
+    clipped = (r < 1 - EPS) | (r > 1 + EPS)
+    torch.testing.assert_close(out["kept_clip_fraction"], clipped[keep].float().mean())
+    torch.testing.assert_close(out["clip_fraction"], clipped.float().mean())
 
     params = list(actor.parameters()) + list(critic.parameters())
     got = torch.autograd.grad(out["loss_objective"] + out["loss_critic"], params)

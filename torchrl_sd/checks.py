@@ -7,7 +7,10 @@ the same ones with the configuration's dotted names.
 
 from __future__ import annotations
 
+import difflib
 import math
+import sys
+from collections.abc import Iterable
 from typing import Any
 
 
@@ -32,8 +35,53 @@ def check_positive(name: str, value: Any, *, allow_none: bool = False) -> None:
 
 
 def check_threshold(name: str, value: Any) -> None:
-    """A dropout threshold: a finite number > 0, or ``None`` (no dropout)."""
-    check_positive(name, value, allow_none=True)
+    """A dropout threshold: a finite number > 0, a one-element tensor holding one, or ``None``.
+
+    Examples:
+        >>> check_threshold("delta", -3.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: delta must be a positive finite number (a float or a one-element tensor), a dropout criterion or None, got -3.0.
+    """
+    number = value
+    # a tensor exists only once torch is imported; the torch-free callers never import it
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(value, torch.Tensor):
+        is_real = value.numel() == 1 and not value.is_complex() and value.dtype != torch.bool
+        number = value.item() if is_real else None
+    if value is None or (_is_number(number) and 0 < number < math.inf):
+        return
+    raise ValueError(
+        f"{name} must be a positive finite number (a float or a one-element tensor), a dropout "
+        f"criterion or None, got {value!r}."
+    )
+
+
+def check_keywords(
+    owner: str, given: Iterable[str], accepted: Iterable[str], hints: dict[str, str] | None = None
+) -> None:
+    """Raise ``TypeError`` for the first of ``given`` not in ``accepted``, naming the nearest.
+
+    The nearest name is ``hints[name]`` when given (a name another loss uses for the same
+    thing, such as ``delta`` for ``rho``), otherwise the closest accepted name by
+    :func:`difflib.get_close_matches`.
+
+    Examples:
+        >>> check_keywords("SDTRPOLoss", ["delta"], ["rho", "max_kl"], {"delta": "rho"})
+        Traceback (most recent call last):
+        ...
+        TypeError: SDTRPOLoss got an unexpected keyword argument 'delta'; did you mean 'rho'?
+    """
+    accepted = sorted(set(accepted))
+    for name in given:
+        if name in accepted:
+            continue
+        nearest = (hints or {}).get(name)
+        if nearest is None:
+            close = difflib.get_close_matches(name, accepted, n=1, cutoff=0.0)
+            nearest = close[0] if close else None
+        suggestion = f"; did you mean {nearest!r}?" if nearest is not None else "."
+        raise TypeError(f"{owner} got an unexpected keyword argument {name!r}{suggestion}")
 
 
 def check_positive_int(name: str, value: Any) -> None:

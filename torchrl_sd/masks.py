@@ -21,7 +21,9 @@ ON_EMPTY: tuple[str, ...] = ("keep_all", "skip")
 
 
 @torch.no_grad()
-def ratio_dropout_mask(log_ratio: torch.Tensor, delta: float, side: Side = "both") -> torch.Tensor:
+def ratio_dropout_mask(
+    log_ratio: torch.Tensor, delta: float | torch.Tensor, side: Side = "both"
+) -> torch.Tensor:
     """The ratio-based dropout indicator (paper eq. ``dropout_indicator`` and its ablations).
 
     With ``r = exp(log_ratio)`` a sample is kept when
@@ -32,7 +34,8 @@ def ratio_dropout_mask(log_ratio: torch.Tensor, delta: float, side: Side = "both
 
     Args:
         log_ratio: ``log pi(a|s) - log pi_old(a|s)`` per sample.
-        delta: the dropout threshold, > 0.
+        delta: the dropout threshold, > 0: a float, or a one-element tensor (a loss's
+            ``delta`` buffer, checked when it is set, not here: that would synchronise).
         side: which deviations are dropped.
 
     Examples:
@@ -45,25 +48,28 @@ def ratio_dropout_mask(log_ratio: torch.Tensor, delta: float, side: Side = "both
         >>> ratio_dropout_mask(log_ratio, delta=0.25, side="right")
         tensor([ True, False,  True])
     """
-    check_positive("delta", delta)
+    if not isinstance(delta, torch.Tensor):
+        check_positive("delta", delta)
     return ratio_deviation(log_ratio, side) < delta
 
 
 @torch.no_grad()
-def kl_dropout_mask(kl: torch.Tensor, rho: float) -> torch.Tensor:
+def kl_dropout_mask(kl: torch.Tensor, rho: float | torch.Tensor) -> torch.Tensor:
     """The KL-based dropout indicator (paper eq. ``kl_based_dropout_indicator``): ``KL_i < rho``.
 
     Args:
         kl: per-sample ``KL(pi_old(.|s_i) || pi(.|s_i))`` (see
             :func:`torchrl_sd.stats.per_sample_kl`).
-        rho: the dropout threshold, > 0.
+        rho: the dropout threshold, > 0 (a float, or a one-element tensor as ``delta`` of
+            :func:`ratio_dropout_mask`).
 
     Examples:
         >>> import torch
         >>> kl_dropout_mask(torch.tensor([0.0, 0.005, 0.02]), rho=0.01)
         tensor([ True,  True, False])
     """
-    check_positive("rho", rho)
+    if not isinstance(rho, torch.Tensor):
+        check_positive("rho", rho)
     return kl.detach() < rho
 
 

@@ -1,15 +1,16 @@
-"""What the three sample-dropout losses share: the mask, its hooks into TorchRL's forward, the diagnostics.
+"""What the sample-dropout losses share: the mask, its hooks into TorchRL's forward, the diagnostics.
 
 The forward pass is TorchRL's own (``ClipPPOLoss.forward`` or ``PPOLoss.forward``). The mixin
-computes the dropout mask first, hands it to that forward through the input tensordict and
-overrides the few hooks the forward calls where the paper differs from PPO: the advantage
-statistics, the log-ratio of dropped samples, and which samples each loss term is averaged over
-(see "The forward pass" in docs/theory.md).
+computes the dropout mask first (the indicator of the paper's eq. ``dropout_indicator``), hands
+it to that forward through the input tensordict and overrides the few hooks the forward calls
+where the paper differs from PPO (eq. ``obj_cd_ppo``, Algorithm 1): the advantage statistics,
+the log-ratio of dropped samples, and which samples each loss term is averaged over.
 """
 
 from __future__ import annotations
 
 import contextlib
+import inspect
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +21,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss, PPOLoss
 from torchrl.objectives.ppo import _broadcast_advantage_to_log_weight
 
-from torchrl_sd.checks import check_bool, check_choice, check_threshold
+from torchrl_sd.checks import check_bool, check_choice, check_keywords, check_threshold
 from torchrl_sd.criteria import DropoutCriterion
 from torchrl_sd.masks import (
     ON_EMPTY,
@@ -36,24 +37,34 @@ from torchrl_sd.stats import (
     masked_surrogate_terms,
 )
 
-#: The diagnostics of sample dropout, always this package's (docs/theory.md, "Diagnostics").
+#: The diagnostics of sample dropout. A ``kept_`` name is over the kept samples; the others
+#: (and every TorchRL statistic) are over every valid sample, whether or not dropout is on.
 DIAGNOSTIC_KEYS: tuple[str, ...] = (
     "kept_fraction",
-    "surrogate_variance",
-    "ratio_max",
-    "ratio_min",
+    "kept_surrogate_variance",
+    "kept_ratio_max",
+    "kept_ratio_min",
+    "kept_ESS",
     "ratio_mean_bias",
     "ratio_deviation",
 )
-#: Statistics TorchRL's losses report too: TorchRL's values without dropout, ours with it.
-SHARED_STATISTIC_KEYS: tuple[str, ...] = (
+#: The kept samples' share of clipped ratios, from the losses with a clipped surrogate.
+KEPT_CLIP_FRACTION = "kept_clip_fraction"
+#: Former names of three diagnostics, still written beside the new ones for one minor version.
+DIAGNOSTIC_ALIASES: dict[str, str] = {
+    "surrogate_variance": "kept_surrogate_variance",
+    "ratio_max": "kept_ratio_max",
+    "ratio_min": "kept_ratio_min",
+}
+#: TorchRL's statistics, always with TorchRL's meaning (computed as TorchRL computes them, on
+#: every sample's ratio); the losses add those of :data:`ADDED_STATISTIC_KEYS` the parent lacks.
+TORCHRL_STATISTIC_KEYS: tuple[str, ...] = (
     "kl_approx",
     "ESS",
     "clip_fraction",
     "max_ratio",
     "mean_ratio",
 )
-#: The statistics of :data:`SHARED_STATISTIC_KEYS` the losses add where the parent lacks them.
 ADDED_STATISTIC_KEYS: tuple[str, ...] = ("kl_approx", "ESS")
 # Where the forward hands the kept samples to TorchRL's forward, in its private copy of the
 # input. Not the user-facing ``sample_dropout_mask`` key: the hooks below must act only inside
@@ -62,6 +73,94 @@ _KEPT = "_sample_dropout_kept"
 # Where the forward hands TorchRL's forward the actor's pass it has already made (the log-ratio
 # the mask is computed from, with its graph), so that the actor runs once per minibatch.
 _ACTOR_PASS = "_sample_dropout_actor_pass"
+# The names that :func:`dropout_diagnostics` gives its kept-sample statistics, and the losses'.
+_KEPT_NAMES = {
+    "ratio_max": "kept_ratio_max",
+    "ratio_min": "kept_ratio_min",
+    "ESS": "kept_ESS",
+    "surrogate_variance": "kept_surrogate_variance",
+}
+
+
+def loss_diagnostics(statistics: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The output names of :func:`~torchrl_sd.stats.dropout_diagnostics`'s statistics, aliases included.
+
+    ``ratio_max``, ``ratio_min``, ``ESS`` and ``surrogate_variance`` are over the kept samples:
+    they become ``kept_ratio_max``, ``kept_ratio_min``, ``kept_ESS`` and
+    ``kept_surrogate_variance``; the former names of :data:`DIAGNOSTIC_ALIASES` are added.
+    """
+    out = {_KEPT_NAMES.get(key, key): value for key, value in statistics.items()}
+    out.update({alias: out[name] for alias, name in DIAGNOSTIC_ALIASES.items() if name in out})
+    return out
+
+
+def accepted_keywords(cls: type) -> frozenset[str]:
+    """Every keyword the constructors of ``cls`` and of its TorchRL parents take by name.
+
+    Read from the signatures (``inspect.signature``), so that an argument a TorchRL release adds
+    is accepted without a change here.
+    """
+    names = set()
+    for base in cls.__mro__:
+        init = base.__dict__.get("__init__")
+        if init is None or base.__module__.startswith("torch.nn") or base is object:
+            continue
+        for parameter in inspect.signature(init).parameters.values():
+            if parameter.kind in (parameter.POSITIONAL_OR_KEYWORD, parameter.KEYWORD_ONLY):
+                names.add(parameter.name)
+    names.discard("self")
+    return frozenset(names)
+
+
+class DropoutThresholdMixin:
+    """The dropout threshold (``delta`` or ``rho``) handled as TorchRL handles ``clip_epsilon``.
+
+    A number (a float or a one-element tensor) is stored as a buffer under the threshold's name,
+    so that it is saved in ``state_dict`` and can be annealed in place (``loss.delta = 0.3`` or
+    ``loss.delta.fill_(0.3)``, compiled graphs included); a
+    :class:`~torchrl_sd.criteria.DropoutCriterion` is a submodule; ``None`` disables dropout.
+    Each assignment is checked with the message of the constructor, and a number and a
+    criterion can replace one another.
+    """
+
+    threshold_name: str = "delta"
+    _schedulable_buffers = frozenset({"delta", "rho"})
+
+    def _check_criterion(self, criterion: DropoutCriterion) -> None:
+        """Raise when ``criterion`` does not apply to this loss (every criterion does by default)."""
+
+    def _check_dropout_threshold(self, value: Any) -> None:
+        if isinstance(value, DropoutCriterion):
+            self._check_criterion(value)
+        else:
+            check_threshold(self.threshold_name, value)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name != self.threshold_name or "_buffers" not in self.__dict__:
+            super().__setattr__(name, value)
+            return
+        self._check_dropout_threshold(value)
+        current = self._buffers.get(name)
+        numeric = value is not None and not isinstance(value, DropoutCriterion)
+        if numeric and current is not None:
+            with torch.no_grad():  # in place: the buffer a compiled graph reads
+                current.copy_(torch.as_tensor(value).reshape(()))
+            return
+        self._buffers.pop(name, None)
+        self._modules.pop(name, None)
+        if isinstance(value, DropoutCriterion):
+            super().__setattr__(name, value)  # a submodule: its state follows the loss
+        elif value is None:
+            self.register_buffer(name, None)
+        else:
+            device = next(iter(self.parameters()), torch.empty(0)).device
+            number = torch.as_tensor(value, dtype=torch.get_default_dtype(), device=device)
+            self.register_buffer(name, number.detach().clone().reshape(()))
+
+    @property
+    def dropout_threshold(self) -> torch.Tensor | DropoutCriterion | None:
+        """The threshold (``delta`` or ``rho``) or criterion; ``None`` disables sample dropout."""
+        return getattr(self, self.threshold_name)
 
 
 @dataclass
@@ -77,44 +176,66 @@ class SampleDropoutKeys(PPOLoss._AcceptedKeys):
     sample_dropout_mask: NestedKey = "sample_dropout_mask"
 
 
-class SampleDropoutLossMixin:
+class SampleDropoutLossMixin(DropoutThresholdMixin):
     """Sample dropout for a TorchRL PPO-family loss; mixed in before the TorchRL parent class.
 
     Subclasses set :attr:`threshold_name` (``"delta"`` or ``"rho"``) and implement
     :meth:`_computed_dropout_mask`, the one place where a dropout criterion is defined.
     """
 
-    threshold_name: str = "delta"
+    # KLPENPPOLoss's forward reads the behaviour policy's distribution parameters from the
+    # input after the actor's pass: that pass must then leave the input as it found it
+    _actor_pass_on_copy: bool = False
+    # names another loss of the package gives the same thing, for the unknown-keyword message
+    _keyword_hints: dict[str, str] = {}
     # one definition for the three losses; TorchRL builds ``tensor_keys`` from ``_AcceptedKeys``
     _AcceptedKeys = SampleDropoutKeys
     default_keys = SampleDropoutKeys
     tensor_keys: SampleDropoutKeys
 
-    def _init_sample_dropout(
-        self, threshold: float | None, critic_dropout: bool, on_empty: OnEmpty
-    ) -> None:
-        check_threshold(self.threshold_name, threshold)
+    def _check_constructor_keywords(self, kwargs: dict[str, Any]) -> None:
+        """Refuse a keyword neither this class nor its TorchRL parent takes (TorchRL ignores it)."""
+        check_keywords(
+            type(self).__name__, kwargs, accepted_keywords(type(self)), self._keyword_hints
+        )
+
+    def _init_sample_dropout(self, threshold: Any, critic_dropout: bool, on_empty: OnEmpty) -> None:
+        """Check the threshold and the options; ``self.<threshold_name>`` is set after TorchRL's init."""
+        self._check_dropout_threshold(threshold)
         check_choice("on_empty", on_empty, ON_EMPTY)
         check_bool("critic_dropout", critic_dropout)
         self.critic_dropout = critic_dropout
         self.on_empty = on_empty
 
-    @property
-    def dropout_threshold(self) -> float | DropoutCriterion | None:
-        """The threshold (``delta`` or ``rho``) or criterion; ``None`` disables sample dropout."""
-        return getattr(self, self.threshold_name)
+    def _diagnostic_names(self) -> tuple[str, ...]:
+        clipped = self._clip_bounds_or_none() is not None
+        return DIAGNOSTIC_KEYS + ((KEPT_CLIP_FRACTION,) if clipped else ())
 
     @property
     def out_keys(self) -> list[str]:
-        """TorchRL's output entries, then the statistics and diagnostics of sample dropout."""
+        """TorchRL's output entries, then the diagnostics of sample dropout and their aliases."""
         if self._out_keys is None:
             keys = list(super().out_keys)
             if self._has_critic and "loss_critic" not in keys:
                 keys.append("loss_critic")
             keys.extend(key for key in ADDED_STATISTIC_KEYS if key not in keys)
-            keys.extend(DIAGNOSTIC_KEYS)
+            keys.extend(self._diagnostic_names())
+            keys.extend(DIAGNOSTIC_ALIASES)
             self._out_keys = keys
         return self._out_keys
+
+    @property
+    def diagnostic_keys(self) -> tuple[str, ...]:
+        """Every statistic the forward outputs besides the loss terms, each under one name.
+
+        TorchRL's statistics (``entropy``, ``kl_approx``, ``clip_fraction``, ``ESS``, ...) and
+        this package's diagnostics, without the former names of :data:`DIAGNOSTIC_ALIASES`;
+        log them all with ``out.select(*loss.diagnostic_keys)``.
+        """
+        skipped = {*DIAGNOSTIC_ALIASES, "kl"}  # KLPENPPOLoss's ``kl`` is per sample
+        return tuple(
+            key for key in self.out_keys if not key.startswith("loss_") and key not in skipped
+        )
 
     @out_keys.setter
     def out_keys(self, values: list[str]) -> None:
@@ -246,9 +367,12 @@ class SampleDropoutLossMixin:
         else:
             log_weight, kl_approx = actor_pass["log_weight"], actor_pass["kl_approx"]
             log_is_weight = actor_pass.get("log_is_weight", default=None)
-            # the actor wrote its distribution's parameters into the pass: building the
-            # distribution from them is the same distribution, without a second network forward
-            dist = self.actor_network.build_dist_from_params(actor_pass["input"])
+            # the actor wrote its distribution's parameters (into the input itself, or into the
+            # copy kept in the pass): the same distribution, without a second network forward
+            source = actor_pass.get("input", default=None)
+            dist = self.actor_network.build_dist_from_params(
+                tensordict if source is None else source
+            )
         kept = tensordict.get(_KEPT, default=None)
         if kept is not None:
             log_weight = torch.where(self._expand_loss_mask(kept, log_weight), log_weight, 0)
@@ -324,17 +448,41 @@ class SampleDropoutLossMixin:
         return self._clip_bounds if isinstance(self, ClipPPOLoss) else None
 
     @torch.no_grad()
+    def _torchrl_statistics(
+        self, log_weight: torch.Tensor, log_is_weight: torch.Tensor | None
+    ) -> dict[str, torch.Tensor]:
+        """``ESS``, ``max_ratio``, ``mean_ratio`` and ``clip_fraction`` as TorchRL computes them.
+
+        On every sample's ratio (the actor's pass, before the log-ratio of dropped samples is
+        set to 0): TorchRL's ``ESS`` per feature over the batch dimension (of shape ``[T]`` for
+        per-token log-ratios ``[B, T, 1]``) and the ratio's extremes and mean over every entry.
+        """
+        log_behaviour_weight = log_weight if log_is_weight is None else log_weight + log_is_weight
+        lw = log_behaviour_weight.squeeze(-1)
+        ess = (2 * lw.logsumexp(0) - (2 * lw).logsumexp(0)).exp()
+        ratio = log_behaviour_weight.exp()
+        statistics = {
+            "ESS": ess / log_weight.shape[0],
+            "max_ratio": ratio.max(),
+            "mean_ratio": ratio.mean(),
+        }
+        clip_bounds = self._clip_bounds_or_none()
+        if clip_bounds is not None:
+            clipped = log_weight.clamp(*clip_bounds) != log_weight
+            statistics["clip_fraction"] = clipped.to(log_weight.dtype).mean()
+        return statistics
+
+    @torch.no_grad()
     def _diagnostics(
         self,
         tensordict: TensorDictBase,
         advantage: torch.Tensor,
         log_weight: torch.Tensor,
         log_is_weight: torch.Tensor | None,
-        kl_approx: torch.Tensor,
         valid: torch.Tensor | None,
         kept: torch.Tensor | None,
     ) -> dict[str, torch.Tensor]:
-        """Every statistic of :data:`DIAGNOSTIC_KEYS` and :data:`SHARED_STATISTIC_KEYS`."""
+        """Every statistic of :data:`DIAGNOSTIC_KEYS` (and ``kept_clip_fraction``), aliases included."""
         advantage = self._maybe_normalize_advantage(advantage, tensordict, update_norm=False)
         advantage = _broadcast_advantage_to_log_weight(advantage, log_weight)
         in_use = valid if kept is None else kept
@@ -350,33 +498,26 @@ class SampleDropoutLossMixin:
         over_kept = {}
         if clip_bounds is not None:
             clipped = log_weight.clamp(*clip_bounds) != log_weight
-            over_kept["clip_fraction"] = clipped.to(log_weight.dtype)
+            over_kept[KEPT_CLIP_FRACTION] = clipped.to(log_weight.dtype)
         statistics = dropout_diagnostics(
-            log_behaviour_weight,
-            valid,
-            kept,
-            over_valid={"kl_approx": kl_approx},
-            over_kept=over_kept,
-            surrogate=surrogate,
+            log_behaviour_weight, valid, kept, over_kept=over_kept, surrogate=surrogate
         )
-        # as ClipPPOLoss: the ratio over every sample, before dropout (``ratio_max``: the kept)
-        ratio = log_behaviour_weight.exp()
-        statistics["max_ratio"], statistics["mean_ratio"] = ratio.max(), ratio.mean()
-        return statistics
+        return loss_diagnostics(statistics)
 
     @torch.no_grad()
     def ratio_statistics(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Ratio diagnostics of the current policy on ``tensordict``, without gradient.
 
         Call it after an optimizer step to measure the step (ESPO's ratio deviation, the
-        paper's ratio range). The range is taken over the samples marked by a dropout mask
-        present in ``tensordict`` (for example written by
+        paper's ratio range, Section 5.3). The ``kept_`` statistics are over the samples marked
+        by a dropout mask present in ``tensordict`` (for example written by
         :class:`~torchrl_sd.SampleDropoutTransform`), otherwise over every valid sample.
 
         Returns:
-            A TensorDict with ``kept_fraction``, ``ratio_max``, ``ratio_min``,
-            ``ratio_mean_bias``, ``ratio_deviation`` and ``ESS``
-            (see :func:`~torchrl_sd.stats.dropout_diagnostics`).
+            A TensorDict with ``kept_fraction``, ``kept_ratio_max``, ``kept_ratio_min``,
+            ``kept_ESS``, ``ratio_mean_bias`` and ``ratio_deviation`` (see
+            :func:`~torchrl_sd.stats.dropout_diagnostics`), and the former names
+            ``ratio_max`` and ``ratio_min``.
         """
         log_weight, _, _, log_is_weight = self._log_weight(
             tensordict.copy(), adv_shape=tensordict.batch_size
@@ -389,7 +530,7 @@ class SampleDropoutLossMixin:
         if keep is not None:
             kept = self._expand_loss_mask(keep.bool(), log_weight)
             kept = kept if valid is None else kept & valid
-        return TensorDict(dropout_diagnostics(log_weight, valid, kept))
+        return TensorDict(loss_diagnostics(dropout_diagnostics(log_weight, valid, kept)))
 
     def _parent_forward(
         self, tensordict: TensorDictBase, kept: torch.Tensor | None
@@ -406,22 +547,24 @@ class SampleDropoutLossMixin:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """The actor's one pass of the forward: the detached log-ratio, KL estimate and IS weight.
 
-        The pass runs on a copy of the input, so that the parent's forward still finds the
-        behaviour policy's distribution parameters there (``KLPENPPOLoss``'s KL reads them). It
-        is kept, with its graph, in ``tensordict`` for the parent's call of :meth:`_log_weight`;
-        an actor that cannot rebuild its distribution from parameters is run again there.
+        The pass writes into ``tensordict`` what the actor writes in TorchRL's forward (the
+        distribution's parameters and, with a shared trunk such as TorchRL's
+        ``ActorValueOperator``, the trunk's output that the critic reads). It is kept, with its
+        graph, in ``tensordict`` for the parent's call of :meth:`_log_weight`. It runs on a copy
+        instead where the parent still needs the input as it was (``KLPENPPOLoss`` reads the
+        behaviour policy's distribution parameters there) and for an actor that cannot rebuild
+        its distribution from parameters, which the parent then runs again.
         """
-        actor_input = tensordict.copy()
         reusable = hasattr(self.actor_network, "build_dist_from_params")
+        on_copy = self._actor_pass_on_copy or not reusable
+        actor_input = tensordict.copy() if on_copy else tensordict
         # a pass the parent cannot reuse needs no graph
         with contextlib.nullcontext() if reusable else torch.no_grad():
             log_weight, _, kl_approx, log_is_weight = super()._log_weight(actor_input, adv_shape)
         if reusable:
-            actor_pass = {
-                "input": actor_input,
-                "log_weight": log_weight,
-                "kl_approx": kl_approx,
-            }
+            actor_pass = {"log_weight": log_weight, "kl_approx": kl_approx}
+            if on_copy:
+                actor_pass["input"] = actor_input
             if log_is_weight is not None:
                 actor_pass["log_is_weight"] = log_is_weight
             tensordict.set(_ACTOR_PASS, TensorDict(actor_pass, batch_size=tensordict.batch_size))
@@ -432,10 +575,12 @@ class SampleDropoutLossMixin:
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """TorchRL's forward over the kept samples, and the diagnostics of docs/theory.md.
+        """TorchRL's forward with the loss terms over the kept samples, and the diagnostics.
 
-        Without dropout (threshold ``None``) the losses and TorchRL's statistics are exactly
-        those of the TorchRL parent class; the diagnostics of sample dropout are added.
+        Without dropout (threshold ``None``) every output of the TorchRL parent class is there
+        with its value; with dropout the loss terms are those of the paper's eq. ``obj_cd_ppo``
+        and TorchRL's statistics keep TorchRL's meaning and shape (every sample's ratio). The
+        diagnostics of sample dropout (:data:`DIAGNOSTIC_KEYS`) are added.
         """
         tensordict = tensordict.clone(False)
         self._check_input_keys(tensordict)
@@ -466,27 +611,31 @@ class SampleDropoutLossMixin:
                     loss_entropy = torch.where(kept.any(), loss_entropy, 0)
                 td_out.set("loss_entropy", loss_entropy)
 
-        statistics = self._diagnostics(
-            tensordict, advantage, log_weight, log_is_weight, kl_approx, valid, kept
+        td_out.update(
+            self._diagnostics(tensordict, advantage, log_weight, log_is_weight, valid, kept)
         )
-        td_out.update({key: statistics[key] for key in DIAGNOSTIC_KEYS})
-        for key in SHARED_STATISTIC_KEYS:
-            # without dropout TorchRL's own value stands; ours fills in what the parent lacks
+        torchrl_statistics = self._torchrl_statistics(log_weight, log_is_weight)
+        torchrl_statistics["kl_approx"] = kl_approx.mean()
+        for key in TORCHRL_STATISTIC_KEYS:
+            # the parent saw the dropped samples' log-ratio at 0: TorchRL's statistics are set
+            # again from the actor's pass; without dropout the parent's own values stand
             from_torchrl = key in td_out.keys()
             if (from_torchrl and kept is not None) or (
                 not from_torchrl and key in ADDED_STATISTIC_KEYS
             ):
-                td_out.set(key, statistics[key])
+                td_out.set(key, torchrl_statistics[key])
         return td_out
 
 
 class RatioDropoutLossMixin(SampleDropoutLossMixin):
     """The ratio indicator of SD-PPO and SD-ESPO: ``delta`` and ``side`` before the parent's args.
 
-    ``delta`` is the paper's fixed threshold, ``None`` (no dropout) or a
-    :class:`~torchrl_sd.criteria.DropoutCriterion` that chooses the kept samples of each
-    minibatch from the ratio distribution; a criterion is a submodule, saved with the loss.
+    ``delta`` is the paper's fixed threshold (eq. ``dropout_indicator``), ``None`` (no dropout)
+    or a :class:`~torchrl_sd.criteria.DropoutCriterion` that chooses the kept samples of each
+    minibatch from the ratio distribution (see :class:`DropoutThresholdMixin`).
     """
+
+    _keyword_hints = {"rho": "delta"}
 
     def __init__(
         self,
@@ -499,14 +648,12 @@ class RatioDropoutLossMixin(SampleDropoutLossMixin):
         on_empty: OnEmpty,
         **kwargs: Any,
     ) -> None:
+        self._check_constructor_keywords(kwargs)
         check_choice("side", side, SIDES)
-        criterion = delta if isinstance(delta, DropoutCriterion) else None
-        self.delta = None if criterion is not None else delta
         self.side = side
-        self._init_sample_dropout(self.delta, critic_dropout, on_empty)
+        self._init_sample_dropout(delta, critic_dropout, on_empty)
         super().__init__(actor_network, critic_network, **kwargs)
-        if criterion is not None:
-            self.delta = criterion  # registered as a submodule: its state follows the loss
+        self.delta = delta
 
     def _computed_dropout_mask(
         self, log_weight: torch.Tensor, tensordict: TensorDictBase, valid: torch.Tensor | None

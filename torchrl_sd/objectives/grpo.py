@@ -8,8 +8,9 @@ import torch
 from tensordict import TensorDictBase
 from torch import distributions as d
 from torchrl.objectives.llm import GRPOLoss
+from torchrl.objectives.llm.grpo import GRPOLossOutput
 
-from torchrl_sd.checks import check_choice, check_threshold
+from torchrl_sd.checks import check_choice, check_keywords
 from torchrl_sd.criteria import DropoutCriterion
 from torchrl_sd.masks import (
     ON_EMPTY,
@@ -19,9 +20,29 @@ from torchrl_sd.masks import (
     apply_on_empty,
     ratio_dropout_mask,
 )
+from torchrl_sd.objectives._dropout import DropoutThresholdMixin, accepted_keywords
+from torchrl_sd.stats import masked_max, masked_min
 
 
-class SDGRPOLoss(GRPOLoss):
+class SDGRPOLossOutput(GRPOLossOutput):
+    """:class:`~torchrl.objectives.llm.GRPOLossOutput` and the kept tokens' ratio statistics.
+
+    ``kept_fraction`` is the share of GRPO's valid tokens that the dropout indicator keeps,
+    ``kept_ratio_max`` and ``kept_ratio_min`` the range of the kept tokens' ratios (``-inf`` and
+    ``inf`` when none is kept), all from the forward's own actor pass; they are ``None`` when
+    ``delta`` is ``None``.
+    """
+
+    kept_fraction: torch.Tensor | None = None
+    kept_ratio_max: torch.Tensor | None = None
+    kept_ratio_min: torch.Tensor | None = None
+
+
+#: The statistics :class:`SDGRPOLoss` adds to GRPO's output.
+GRPO_DIAGNOSTIC_KEYS: tuple[str, ...] = ("kept_fraction", "kept_ratio_max", "kept_ratio_min")
+
+
+class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
     r"""GRPO with the ratio criterion of sample dropout on its tokens: a drop-in for :class:`~torchrl.objectives.llm.GRPOLoss`.
 
     With the token ratio ``r_t = pi(y_t|y_{<t}) / pi_old(y_t|y_{<t})`` and the indicator
@@ -57,8 +78,10 @@ class SDGRPOLoss(GRPOLoss):
         **kwargs: forwarded to :class:`~torchrl.objectives.llm.GRPOLoss` (``clip_epsilon``,
             ``kl_mask_threshold``, ``aggregation``, ``masking_strategy``, ...).
 
-    GRPO's output is a fixed :class:`~torchrl.objectives.llm.GRPOLossOutput`; the kept tokens
-    are read with :meth:`dropout_mask`.
+    The output is an :class:`SDGRPOLossOutput`: GRPO's fields and ``kept_fraction``,
+    ``kept_ratio_max`` and ``kept_ratio_min``, from the actor pass the forward already makes
+    (:attr:`diagnostic_keys` names every logged statistic). The kept tokens themselves are read
+    with :meth:`dropout_mask`.
 
     Examples:
         >>> import torch
@@ -84,24 +107,52 @@ class SDGRPOLoss(GRPOLoss):
         >>> loss(data).loss_objective.backward()
     """
 
+    output_type = SDGRPOLossOutput
+
     def __init__(
         self,
         actor_network: Any = None,
         *,
-        delta: float | DropoutCriterion | None = 1.0,
+        delta: float | torch.Tensor | DropoutCriterion | None = 1.0,
         side: Side = "both",
         on_empty: OnEmpty = "keep_all",
         **kwargs: Any,
     ) -> None:
+        check_keywords(type(self).__name__, kwargs, accepted_keywords(type(self)), {"rho": "delta"})
         check_choice("side", side, SIDES)
         check_choice("on_empty", on_empty, ON_EMPTY)
-        criterion = delta if isinstance(delta, DropoutCriterion) else None
-        if criterion is None:
-            check_threshold("delta", delta)
+        self._check_dropout_threshold(delta)
         super().__init__(actor_network, **kwargs)
-        self.delta = delta  # a criterion is registered as a submodule: its state follows the loss
+        self.delta = delta
         self.side = side
         self.on_empty = on_empty
+        self._pass_statistics: dict[str, torch.Tensor] | None = None
+
+    @property
+    def diagnostic_keys(self) -> tuple[str, ...]:
+        """GRPO's statistics and this loss's (:data:`GRPO_DIAGNOSTIC_KEYS`) that the forward outputs.
+
+        ``{key: getattr(out, key) for key in loss.diagnostic_keys}`` logs them all.
+        """
+        keys = ["clip_fraction", "kl_approx", "ESS"]
+        if self.entropy_bonus:
+            keys.append("entropy")
+        if self.kl_to_ref_coeff is not None and self.kl_to_ref_coeff > 0:
+            keys.append("kl_to_ref")
+        if self.kl_to_inference_coeff is not None:
+            keys.append("kl_to_inference")
+        if self.delta is not None:
+            keys.extend(GRPO_DIAGNOSTIC_KEYS)
+        return tuple(keys)
+
+    def forward(self, tensordict: TensorDictBase) -> SDGRPOLossOutput:
+        """GRPO's forward over the kept tokens; the kept tokens' statistics added to its output."""
+        self._pass_statistics = None
+        out = super().forward(tensordict)
+        statistics, self._pass_statistics = self._pass_statistics, None
+        for key, value in (statistics or {}).items():
+            setattr(out, key, value)
+        return out
 
     def _log_weight(
         self, tensordict: TensorDictBase, adv_shape: torch.Size
@@ -114,6 +165,14 @@ class SDGRPOLoss(GRPOLoss):
         if self.delta is None:
             return log_weight, dist, kl_approx, mask
         kept = self._kept_tokens(log_weight.detach(), tensordict, mask)
+        with torch.no_grad():
+            # from the pass that the forward makes anyway: no second actor forward
+            ratio = log_weight.detach().squeeze(-1).exp()
+            self._pass_statistics = {
+                "kept_fraction": kept.sum().to(ratio.dtype) / mask.sum().clamp_min(1),
+                "kept_ratio_max": masked_max(ratio, kept),
+                "kept_ratio_min": masked_min(ratio, kept),
+            }
         log_weight = torch.where(kept.unsqueeze(-1), log_weight, 0)
         return log_weight, dist, kl_approx, kept
 

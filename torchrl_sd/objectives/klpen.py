@@ -84,6 +84,8 @@ class SDKLPENPPOLoss(RatioDropoutLossMixin, KLPENPPOLoss):
         0.5
     """
 
+    _actor_pass_on_copy = True
+
     def __init__(
         self,
         actor_network: ProbabilisticTensorDictSequential | None = None,

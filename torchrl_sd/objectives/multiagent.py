@@ -137,7 +137,7 @@ class SDIPPOLoss(RatioDropoutLossMixin, IPPOLoss):
         >>> critic = TensorDictModule(torch.nn.Linear(4, 1), in_keys=[("agents", "observation")],
         ...                           out_keys=[("agents", "state_value")])
         >>> loss = SDIPPOLoss(actor, critic, delta=0.5, on_empty="skip")
-        >>> loss.delta, loss.on_empty
+        >>> float(loss.delta), loss.on_empty
         (0.5, 'skip')
     """
     )

@@ -20,7 +20,7 @@ from torchrl_sd.natural_gradient import (
     flat_parameters,
     trust_region_step,
 )
-from torchrl_sd.objectives._dropout import SampleDropoutLossMixin
+from torchrl_sd.objectives._dropout import SampleDropoutLossMixin, loss_diagnostics
 from torchrl_sd.stats import (
     dropout_diagnostics,
     masked_mean,
@@ -111,6 +111,14 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
     """
 
     threshold_name = "rho"
+    _keyword_hints = {"delta": "rho"}
+
+    def _check_criterion(self, criterion: DropoutCriterion) -> None:
+        if not criterion.applies_to_kl:
+            raise ValueError(
+                f"rho={criterion!r} does not apply to SD-TRPO's per-state KL: give a number, a "
+                "QuantileThreshold or an AdaptiveThreshold with measure='kept_fraction'."
+            )
 
     def __init__(
         self,
@@ -131,26 +139,20 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         loss_critic_type: str = "l2",
         **kwargs: Any,
     ) -> None:
+        self._check_constructor_keywords(kwargs)
         check_positive("max_kl", max_kl)
         check_positive("cg_damping", cg_damping)
         check_positive("kl_tolerance", kl_tolerance)
         check_fraction("backtrack_coeff", backtrack_coeff, include_one=False)
         check_positive_int("cg_iterations", cg_iterations)
         check_positive_int("line_search_steps", line_search_steps)
-        criterion = rho if isinstance(rho, DropoutCriterion) else None
-        if criterion is not None and not criterion.applies_to_kl:
-            raise ValueError(
-                f"rho={criterion!r} does not apply to SD-TRPO's per-state KL: give a number, a "
-                "QuantileThreshold or an AdaptiveThreshold with measure='kept_fraction'."
-            )
-        self.rho = None if criterion is not None else rho
         self.max_kl = max_kl
         self.cg_iterations = cg_iterations
         self.cg_damping = cg_damping
         self.line_search_steps = line_search_steps
         self.backtrack_coeff = backtrack_coeff
         self.kl_tolerance = kl_tolerance
-        self._init_sample_dropout(self.rho, critic_dropout, on_empty)
+        self._init_sample_dropout(rho, critic_dropout, on_empty)
         super().__init__(
             actor_network,
             critic_network,
@@ -159,8 +161,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             loss_critic_type=loss_critic_type,
             **kwargs,
         )
-        if criterion is not None:
-            self.rho = criterion  # registered as a submodule: its state follows the loss
+        self.rho = rho
 
     def _kl_mask(
         self, kl: torch.Tensor, valid: torch.Tensor | None, *, adapt: bool
@@ -244,7 +245,7 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             over_valid={"kl_approx": kl_approx},
             surrogate=gain,
         )
-        return {"loss_objective": -masked_mean(gain, in_use), **diagnostics}
+        return {"loss_objective": -masked_mean(gain, in_use), **loss_diagnostics(diagnostics)}
 
     def _natural_gradient_step(
         self, batch: _TrustRegionBatch, kept: torch.Tensor | None, params: list[torch.Tensor]
@@ -316,10 +317,11 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
             from this update: over the samples the update optimised (its KL mask, not the
             ``(r - 1) - log r`` estimator of :meth:`forward`) and with the final parameters,
             after the accepted step (before it, when the step was rejected):
-            ``loss_objective`` (the negative surrogate), ``surrogate_variance``,
-            ``kept_fraction``, ``ratio_max``, ``ratio_min`` and ``ESS`` over the kept samples,
-            ``ratio_mean_bias``, ``ratio_deviation`` and ``kl_approx`` over the valid ones
-            (see :func:`~torchrl_sd.stats.dropout_diagnostics`).
+            ``loss_objective`` (the negative surrogate), ``kept_fraction``, and
+            ``kept_surrogate_variance``, ``kept_ratio_max``, ``kept_ratio_min`` and ``kept_ESS``
+            over the kept samples, ``ratio_mean_bias``, ``ratio_deviation`` and ``kl_approx``
+            over the valid ones (see :func:`~torchrl_sd.stats.dropout_diagnostics`), and the
+            former names ``surrogate_variance``, ``ratio_max`` and ``ratio_min``.
         """
         batch = self._trust_region_batch(tensordict.clone(False))
         params = self._actor_parameters()

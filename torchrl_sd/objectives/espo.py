@@ -62,6 +62,9 @@ class SDESPOLoss(RatioDropoutLossMixin, PPOLoss):
         1.0
     """
 
+    # ESPO has no clip: its step is bounded by the dropout threshold and the early stop
+    _keyword_hints = {"rho": "delta", "clip_epsilon": "delta"}
+
     def __init__(
         self,
         actor_network: ProbabilisticTensorDictSequential | None = None,

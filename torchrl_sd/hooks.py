@@ -1,4 +1,8 @@
-"""ESPO's early stop on the ratio deviation (see docs/theory.md), for plain loops and TorchRL trainers."""
+"""ESPO's early stop on the ratio deviation, for plain loops and TorchRL trainers.
+
+The rule is ESPO's (Sun et al., "You May Not Need Ratio Clipping in PPO"), which SD-ESPO keeps
+(Lin et al., arXiv:2302.02299, Section 4.2, with the threshold ``delta_es`` of its Table 4).
+"""
 
 from __future__ import annotations
 
@@ -41,6 +45,7 @@ class EarlyStopOnRatioDeviation(TrainerHookBase):
     Attributes:
         steps: optimizer steps taken in the current iteration.
         stop_step: the step (1-based) at which the rule fired, or ``None``.
+        diagnostic_keys: the names of :meth:`diagnostics`.
 
     Examples:
         >>> stopper = EarlyStopOnRatioDeviation(delta_es=0.25)
@@ -61,6 +66,35 @@ class EarlyStopOnRatioDeviation(TrainerHookBase):
         self.loss_module = loss_module
         self.last_deviation: float | None = None
         self.reset()
+
+    diagnostic_keys: tuple[str, ...] = (
+        "early_stop_steps",
+        "early_stop_step",
+        "early_stop_ratio_deviation",
+    )
+
+    def diagnostics(self) -> dict[str, float]:
+        """The current iteration's statistics, for a logger in one line.
+
+        ``early_stop_steps``: the optimizer steps taken; ``early_stop_step``: the step at which
+        the rule fired (NaN when it has not); ``early_stop_ratio_deviation``: the last measured
+        deviation (NaN before the first step).
+
+        Examples:
+            >>> stopper = EarlyStopOnRatioDeviation(delta_es=0.25)
+            >>> stopper.update(0.3)
+            True
+            >>> stopper.diagnostics()
+            {'early_stop_steps': 1.0, 'early_stop_step': 1.0, 'early_stop_ratio_deviation': 0.3}
+        """
+        nan = float("nan")
+        return {
+            "early_stop_steps": float(self.steps),
+            "early_stop_step": nan if self.stop_step is None else float(self.stop_step),
+            "early_stop_ratio_deviation": nan
+            if self.last_deviation is None
+            else self.last_deviation,
+        }
 
     def reset(self) -> None:
         """Start a new iteration: no step taken, not stopped."""

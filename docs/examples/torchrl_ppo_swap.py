@@ -4,7 +4,8 @@ The loop has the structure of TorchRL's ``sota-implementations/ppo/ppo_mujoco.py
 TorchRL PPO tutorial: a ``GymEnv`` with observation normalisation, a ``Collector``, a
 ``ReplayBuffer`` over a ``LazyTensorStorage`` sampled without replacement, ``GAE`` recomputed
 at every epoch, and a clipped PPO loss. The only line that changes for sample dropout is the
-construction of the loss (marked ``<-- the swap``).
+construction of the loss (marked ``<-- the swap``), and one line logs its diagnostics
+(``<-- the logging line``).
 
 Run it with the defaults for a smoke test (2048 frames, a few seconds on a CPU)::
 
@@ -139,6 +140,10 @@ def main(argv: list[str] | None = None) -> None:
         optim, start_factor=1.0, end_factor=0.0, total_iters=num_steps
     )
 
+    # TorchRL's loop logs the loss terms; one line adds every diagnostic of the loss
+    logged_keys = ["loss_objective", "loss_critic", "loss_entropy"]
+    logged_keys += getattr(loss_module, "diagnostic_keys", ())  # <-- the logging line
+
     frames = 0
     for iteration, data in enumerate(collector):
         frames += data.numel()
@@ -156,8 +161,9 @@ def main(argv: list[str] | None = None) -> None:
                 optim.step()
                 optim.zero_grad()
                 scheduler.step()
-                metrics.append(loss.detach())
-        metrics = torch.stack(metrics).float().mean()
+                metrics.append(loss.select(*logged_keys).detach())
+        steps = torch.stack(metrics)
+        metrics = steps.float().mean()  # a mean of minibatch means; the extremes below are not
         line = f"iter {iteration:3d} frames {frames:7d}"
         if episode_returns.numel():
             line += f" return {episode_returns.mean().item():9.2f}"
@@ -165,8 +171,9 @@ def main(argv: list[str] | None = None) -> None:
         if "kept_fraction" in metrics.keys():
             line += (
                 f" kept {metrics['kept_fraction'].item():.3f}"
-                f" ratio [{metrics['ratio_min'].item():.3f}, {metrics['ratio_max'].item():.3f}]"
-                f" surrogate_var {metrics['surrogate_variance'].item():.4f}"
+                f" kept ratio [{steps['kept_ratio_min'].min().item():.3f},"
+                f" {steps['kept_ratio_max'].max().item():.3f}]"
+                f" kept surrogate_var {metrics['kept_surrogate_variance'].item():.4f}"
             )
         print(line, flush=True)
         collector.update_policy_weights_()

@@ -6,8 +6,8 @@ three. Each is passed where the fixed threshold goes, as ``delta`` of
 :class:`~torchrl_sd.SDClipPPOLoss` or :class:`~torchrl_sd.SDESPOLoss`
 (``SDClipPPOLoss(actor, critic, delta=QuantileThreshold(0.9))``), respects the loss's ``side``,
 and is a module, so a stateful one is saved and restored with the loss's ``state_dict``. The
-equations are the pure functions of :mod:`torchrl_sd.masks`; see docs/theory.md, "Beyond the
-paper".
+equations are the pure functions of :mod:`torchrl_sd.masks`; none is in the paper, whose
+indicator (eq. ``dropout_indicator``) is the fixed threshold.
 """
 
 from __future__ import annotations

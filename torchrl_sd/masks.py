@@ -1,4 +1,4 @@
-"""Dropout indicators of sample dropout (see docs/theory.md).
+"""Dropout indicators of sample dropout (Lin et al., arXiv:2302.02299, Section 4.2).
 
 Each function is pure and returns a boolean tensor of the shape of its input: ``True`` marks a
 sample that is *kept* in the objective. The masks are computed without gradient (the paper's
@@ -79,7 +79,8 @@ def apply_on_empty(
     """Combine a dropout mask with a validity mask and resolve the all-dropped case.
 
     The result keeps the samples that are both valid and kept. When no valid sample is kept,
-    ``on_empty="keep_all"`` keeps every valid sample (the authors' release), ``"skip"`` keeps
+    ``on_empty="keep_all"`` keeps every valid sample (as the authors' release does,
+    https://github.com/LinZichuan/sdpo), ``"skip"`` keeps
     none (the losses are then exactly zero). No host synchronisation is needed.
 
     Args:

@@ -1,4 +1,4 @@
-"""The pieces of TRPO's natural-gradient step (see docs/theory.md), as small pure functions."""
+"""The pieces of TRPO's natural-gradient step (the paper's eq. ``obj_trpo``), as small pure functions."""
 
 from __future__ import annotations
 

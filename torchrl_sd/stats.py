@@ -1,4 +1,4 @@
-"""Masked statistics and divergences used by the sample-dropout losses (see docs/theory.md).
+"""Masked statistics and divergences used by the sample-dropout losses (Lin et al., arXiv:2302.02299).
 
 Every reduction over samples in this package goes through :func:`masked_mean`, which is the
 paper's ``sum(m * x) / max(sum(m), 1)``. A ``mask`` of ``None`` means "every sample". Masked-out

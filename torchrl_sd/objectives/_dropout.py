@@ -336,7 +336,7 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
     def _standardize_advantage(
         self, advantage: torch.Tensor, tensordict: TensorDictBase
     ) -> torch.Tensor:
-        """Standardise over the kept samples when dropout is on (as in the authors' release)."""
+        """Standardise over the kept samples when dropout is on (as the authors' release does)."""
         kept = tensordict.get(_KEPT, default=None)
         if kept is None:
             return super()._standardize_advantage(advantage, tensordict)

@@ -38,7 +38,7 @@ class SDESPOLoss(RatioDropoutLossMixin, PPOLoss):
             criterion of :mod:`torchrl_sd.criteria` (as for :class:`~torchrl_sd.SDClipPPOLoss`).
         side: ``"both"`` (SD-ESPO), ``"left"`` (LSD-ESPO) or ``"right"`` (RSD-ESPO).
         critic_dropout: mask the critic loss too. Default ``True`` (the paper's equation);
-            the authors' release turns it off for SD-ESPO.
+            the authors' release (https://github.com/LinZichuan/sdpo) turns it off for SD-ESPO.
         on_empty: ``"keep_all"`` (default) or ``"skip"``, as in
             :class:`~torchrl_sd.SDClipPPOLoss`.
         **kwargs: forwarded to :class:`~torchrl.objectives.PPOLoss`.

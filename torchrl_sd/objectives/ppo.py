@@ -38,25 +38,33 @@ class SDClipPPOLoss(RatioDropoutLossMixin, ClipPPOLoss):
         critic_network: the value network.
 
     Keyword Args:
-        delta: the dropout threshold (default 1.0, the paper's MuJoCo setting; 0.5 for DMControl
-            and Atari), ``None`` to disable dropout, or a criterion of :mod:`torchrl_sd.criteria`
-            that sets the kept samples from each minibatch's ratio distribution
-            (``QuantileThreshold``, ``VarianceTargetThreshold``, ``AdaptiveThreshold``).
+        delta: the dropout threshold, a float or a one-element tensor (default 1.0, the paper's
+            MuJoCo setting, its Table ``app:hyper:ppo``; 0.5 for DMControl and Atari), stored as
+            a buffer that can be annealed like ``clip_epsilon`` (``loss.delta = 0.5``); ``None``
+            to disable dropout; or a criterion of :mod:`torchrl_sd.criteria` that sets the kept
+            samples from each minibatch's ratio distribution (``QuantileThreshold``,
+            ``VarianceTargetThreshold``, ``AdaptiveThreshold``). Checked when set.
         side: ``"both"`` (SD, ``|r-1| < delta``), ``"left"`` (LSD, ``1-r < delta``) or
             ``"right"`` (RSD, ``r-1 < delta``).
-        critic_dropout: mask the critic loss too (default ``True``, the paper and the release).
-        on_empty: when a minibatch keeps no sample, ``"keep_all"`` (default, the release) keeps
+        critic_dropout: mask the critic loss too (default ``True``: the paper's eq. ``obj_cd_ppo``
+            and the authors' release, https://github.com/LinZichuan/sdpo).
+        on_empty: when a minibatch keeps no sample, ``"keep_all"`` (default, as the release) keeps
             every valid sample; ``"skip"`` makes the losses exactly zero.
         **kwargs: forwarded to :class:`~torchrl.objectives.ClipPPOLoss` (``clip_epsilon``,
             ``entropy_coeff``, ``critic_coeff``, ``loss_critic_type``, ``normalize_advantage``,
-            ``functional``, ``reduction``, ...).
+            ``functional``, ``reduction``, ...). A keyword ``ClipPPOLoss`` does not take raises
+            ``TypeError`` naming the nearest valid one.
 
     The output holds every entry of :class:`~torchrl.objectives.ClipPPOLoss` (``loss_objective``,
     ``loss_critic``, ``loss_entropy``, ``entropy``, ``clip_fraction``, ``ESS``, ``kl_approx``,
-    ``max_ratio``, ``mean_ratio``, ...; with dropout ``clip_fraction`` and ``ESS`` are over the
-    kept samples) and the diagnostics ``kept_fraction``, ``surrogate_variance``, ``ratio_max``,
-    ``ratio_min``, ``ratio_mean_bias`` and ``ratio_deviation``. The forward is ClipPPOLoss's own,
-    with the mask handed to it (docs/theory.md, "The forward pass").
+    ``max_ratio``, ``mean_ratio``, ...), with TorchRL's meaning and shape (every sample) whether
+    or not dropout is on, and the diagnostics ``kept_fraction``, ``kept_clip_fraction``,
+    ``kept_ESS``, ``kept_surrogate_variance``, ``kept_ratio_max`` and ``kept_ratio_min`` over the
+    kept samples, ``ratio_mean_bias`` and ``ratio_deviation`` over every valid sample (the
+    statistics of the paper's Section 5.3); ``surrogate_variance``, ``ratio_max`` and
+    ``ratio_min`` are their former names. :attr:`diagnostic_keys` names every statistic once:
+    ``out.select(*loss.diagnostic_keys)`` logs them. The forward is ClipPPOLoss's own,
+    with the mask handed to it (the paper's eq. ``obj_cd_ppo`` and Algorithm 1).
 
     Examples:
         >>> import torch

@@ -44,9 +44,10 @@ class SDTRPOLoss(SampleDropoutLossMixin, PPOLoss):
         \qquad m_i = 1[KL(\pi_{old}(\cdot|s_i) \| \pi_{\tilde\theta}(\cdot|s_i)) < \rho]
 
     where :math:`\tilde\theta` is the full natural-gradient step computed on every sample
-    (docs/theory.md: step on all samples, per-sample KL to that trial policy, mask, then the
-    masked gradient, conjugate gradient again and the line search on the masked surrogate; the
-    authors' release computed this mask but never applied it). The step is found by
+    (the paper's eq. ``obj_cd_trpo`` and ``kl_based_dropout_indicator``: step on all samples,
+    per-sample KL to that trial policy, mask, then the masked gradient, conjugate gradient again
+    and the line search on the masked surrogate; the authors' release,
+    https://github.com/LinZichuan/sdpo, computed this mask but never applied it). The step is found by
     ``cg_iterations`` of conjugate gradient on Fisher-vector products of the mean KL (plus
     ``cg_damping * v``), scaled to ``s = x sqrt(2 max_kl / x.F.x)``, and backtracked by
     ``backtrack_coeff`` up to ``line_search_steps`` times until the mean KL is at most

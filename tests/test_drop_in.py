@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import inspect
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -337,3 +338,27 @@ def test_sd_grpo_reports_the_kept_tokens_from_the_pass_it_makes():
         "kept_ratio_max",
         "kept_ratio_min",
     }
+
+
+# -- the recipe's losses with a shared trunk -------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sd_ppo", "espo", "sd_espo"])
+def test_the_recipe_losses_train_a_shared_trunk(algo):
+    # the recipe builds its losses from the configuration and stores only what they read
+    # (minibatch_keys): the trunk's output is not among the stored entries
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_sd.training.builders import make_loss, minibatch_keys
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base=None):
+        cfg = compose("config", overrides=["env=hopper", "compile=false", f"algo={algo}"])
+    actor, critic = shared_trunk_agent()
+    loss = make_loss(cfg.algo, actor, critic)
+    batch = shared_trunk_batch(actor).select(*minibatch_keys(loss), strict=False)
+    assert "hidden" not in batch.keys()
+    out = loss(batch)
+    (out["loss_objective"] + out["loss_critic"]).backward()
+    trunk = actor.module[0].module
+    assert trunk.weight.grad is not None and trunk.weight.grad.abs().sum() > 0

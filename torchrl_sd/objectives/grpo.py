@@ -67,8 +67,9 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
             :class:`~torchrl.objectives.llm.GRPOLoss`.
 
     Keyword Args:
-        delta: the dropout threshold (default 1.0, as :class:`~torchrl_sd.SDClipPPOLoss`, whose
-            clipped surrogate GRPO shares), ``None`` to disable dropout, or a criterion of
+        delta: the dropout threshold, a float or a one-element tensor stored as an annealable
+            buffer (default 1.0, as :class:`~torchrl_sd.SDClipPPOLoss`, whose clipped surrogate
+            GRPO shares), ``None`` to disable dropout, or a criterion of
             :mod:`torchrl_sd.criteria`, which then reads the minibatch's token ratios.
         side: ``"both"`` (``|r-1| < delta``), ``"left"`` (``1-r < delta``) or ``"right"``
             (``r-1 < delta``).
@@ -104,7 +105,10 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
         >>> loss.dropout_mask(data)  # pi = 1/4: r = 1.01, 1.01, 0.46, 1.01
         tensor([[ True,  True, False,  True],
                 [ True,  True, False,  True]])
-        >>> loss(data).loss_objective.backward()
+        >>> out = loss(data)
+        >>> out.loss_objective.backward()
+        >>> float(out.kept_fraction), round(float(out.kept_ratio_max), 4)
+        (0.75, 1.0138)
     """
 
     output_type = SDGRPOLossOutput

@@ -362,3 +362,20 @@ def test_the_recipe_losses_train_a_shared_trunk(algo):
     (out["loss_objective"] + out["loss_critic"]).backward()
     trunk = actor.module[0].module
     assert trunk.weight.grad is not None and trunk.weight.grad.abs().sum() > 0
+
+
+def test_an_annealed_delta_reaches_the_compiled_forward_without_recompiling():
+    actor, critic = make_actor("normal"), make_critic()
+    batch = make_batch(actor)
+    loss = SDClipPPOLoss(actor, critic, delta=0.5)
+    compiled = torch.compile(loss)
+    compiled(batch.clone())
+    for delta in (0.2, 0.05):
+        loss.delta = delta  # as a schedule anneals clip_epsilon
+        torch.compiler.set_stance("fail_on_recompile")
+        try:
+            out = compiled(batch.clone())
+        finally:
+            torch.compiler.set_stance("default")
+        kept = hand_kept(actor, batch, delta)
+        torch.testing.assert_close(out["kept_fraction"], kept.float().mean())

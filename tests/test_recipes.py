@@ -30,6 +30,8 @@ from recipe_helpers import (
     tiny,
 )
 
+from torchrl_sd.training.checkpoint import load_checkpoint
+
 # -- 1. every algorithm on Hopper ----------------------------------------------------------------
 
 
@@ -236,10 +238,7 @@ def test_same_seed_gives_the_same_run(tmp_path: Path) -> None:
         return [{key: value for key, value in row.items() if key != "wall_time"} for row in rows]
 
     assert without_wall_time(run_dirs_[0]) == without_wall_time(run_dirs_[1])
-    states = [
-        torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)["loss"]
-        for run_dir in run_dirs_
-    ]
+    states = [load_checkpoint(run_dir / "checkpoints" / "last.pt")["loss"] for run_dir in run_dirs_]
     assert states[0].keys() == states[1].keys()
     for key in states[0]:
         assert torch.equal(states[0][key], states[1][key]), key

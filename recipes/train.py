@@ -71,6 +71,7 @@ from torchrl_sd.training.run_files import (
     write_config,
     write_summary,
 )
+from torchrl_sd.training.run_log import RunLog, mujoco_warnings_logged
 from torchrl_sd.training.validation import ConfigError, resolve_device, validate_config
 
 
@@ -80,7 +81,10 @@ class NonFiniteError(RuntimeError):
 
 def evaluate(cfg: DictConfig, actor: Any, train_env: Any, iteration: int) -> float:
     """Mean return of the deterministic policy, observation statistics frozen from training."""
-    env = make_env(cfg.env.family, cfg.env.name, seed=cfg.seed + 1_000_000 + iteration, num_envs=1)
+    with mujoco_warnings_logged():
+        env = make_env(
+            cfg.env.family, cfg.env.name, seed=cfg.seed + 1_000_000 + iteration, num_envs=1
+        )
     env.freeze_statistics_from(train_env)
     returns = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -162,9 +166,10 @@ def train(cfg: DictConfig, run_dir: Path, resume: Resume | None = None) -> dict[
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
 
-    env = make_env(
-        cfg.env.family, cfg.env.name, seed=cfg.seed, num_envs=cfg.num_envs, gamma=algo.gamma
-    )
+    with mujoco_warnings_logged():
+        env = make_env(
+            cfg.env.family, cfg.env.name, seed=cfg.seed, num_envs=cfg.num_envs, gamma=algo.gamma
+        )
     actor, critic = make_networks(algo, env)
     actor, critic = actor.to(device), critic.to(device)
     loss = make_loss(algo, actor, critic)
@@ -207,7 +212,13 @@ def train(cfg: DictConfig, run_dir: Path, resume: Resume | None = None) -> dict[
     final_frames = (cfg.total_frames // algo.frames_per_batch) * algo.frames_per_batch
     remaining = final_frames - frames
     collector = make_collector(cfg, env, actor, max(remaining, algo.frames_per_batch), device)
-    progress = tqdm(total=cfg.total_frames, initial=frames, unit="frame", disable=not cfg.progress)
+    # one rate, frames/s since the start as metrics.csv has it, not also tqdm's recent one
+    progress = tqdm(
+        total=cfg.total_frames,
+        initial=frames,
+        disable=not cfg.progress,
+        bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} frames [{elapsed}<{remaining}{postfix}]",
+    )
     recent_return = math.nan
     started = time.perf_counter() - wall_time
     for batch in collector if remaining > 0 else ():
@@ -294,7 +305,9 @@ def train(cfg: DictConfig, run_dir: Path, resume: Resume | None = None) -> dict[
                 checkpoint_path,
             )
         progress.update(batch.numel())
-        progress.set_postfix(fps=f"{frames / row['wall_time']:.0f}", ret=f"{recent_return:.1f}")
+        progress.set_postfix(
+            {"frames/s": f"{frames / row['wall_time']:.0f}", "return": f"{recent_return:.1f}"}
+        )
     progress.close()
     logger.close()  # TensorBoard flushes every 2 minutes, a W&B run writes its file at finish
     collector.shutdown()
@@ -494,7 +507,8 @@ def run(cfg: DictConfig, run_dir: Path) -> None:
         # provenance for the results: the code's commit and the machine of the run's last segment
         identity |= {"code": git_commit(Path(__file__).parent), "machine": machine_description()}
         try:
-            result = train(cfg, run_dir, resume)
+            with RunLog(run_dir):
+                result = train(cfg, run_dir, resume)
         except Exception as error:
             failed = {"status": "failed", **identity, "error": f"{type(error).__name__}: {error}"}
             try:
@@ -502,9 +516,23 @@ def run(cfg: DictConfig, run_dir: Path) -> None:
             except OSError:
                 pass  # a full or read-only disk: the error being raised is the one to report
             raise
-        write_summary(
-            run_dir, {"status": "completed", **identity, **result, **final_summary(run_dir)}
-        )
+        summary = {"status": "completed", **identity, **result, **final_summary(run_dir)}
+        write_summary(run_dir, summary)
+        print(closing_line(summary, run_dir))
+
+
+def closing_line(summary: dict[str, Any], run_dir: Path) -> str:
+    """What a finished run gives, in one line: ``summary.json``'s numbers and where the run is."""
+
+    def value(key: str) -> str:
+        return "none" if summary[key] is None else f"{summary[key]:.1f}"
+
+    minutes, seconds = divmod(round(summary["wall_time"]), 60)
+    return (
+        f"done: final return {value('final_return')}, "
+        f"last evaluation return {value('final_eval_return')}, "
+        f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}, run directory {run_dir}"
+    )
 
 
 def os_error_line(error: OSError, run_dir: Path) -> str:

@@ -41,6 +41,7 @@ class RunLog:
 
     Examples:
         >>> import logging, tempfile
+        >>> import torchrl  # sets up its logger: information at INFO, to the console
         >>> from pathlib import Path
         >>> run_dir = Path(tempfile.mkdtemp())
         >>> with RunLog(run_dir):

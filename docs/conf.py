@@ -75,8 +75,8 @@ def _class_signature(app, what, name, obj, options, signature, return_annotation
 
     TorchRL's ``LossModule.__new__(cls, *args, **kwargs)`` would otherwise be shown for the losses.
     """
-    if what != "class" or not name.startswith("torchrl_sd."):
-        return None
+    if what != "class" or not getattr(obj, "__module__", "").startswith("torchrl_sd"):
+        return None  # a class a module imports (collections.deque) keeps autodoc's own
     sig = inspect.signature(obj)
     params = [p.replace(annotation=inspect.Parameter.empty) for p in sig.parameters.values()]
     return str(sig.replace(parameters=params, return_annotation=inspect.Signature.empty)), None

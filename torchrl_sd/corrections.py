@@ -28,6 +28,7 @@ entries may hold anything (``-inf``, ``nan``, huge values): they are *selected a
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
@@ -606,3 +607,88 @@ def correction_diagnostics(
         "ESS": effective_sample_size(log_r, valid),
         "chi_square": mean((ratio - 1) ** 2),
     }
+
+
+# -- declarative corrections for a loss --------------------------------------------------------
+
+RatioName = Literal["mismatch", "combined", "drift"]
+RATIOS: tuple[str, ...] = ("mismatch", "combined", "drift")
+
+
+@dataclass(frozen=True)
+class Correction:
+    """A correction a loss applies to one of the ratios: a token mask, a weight, or both.
+
+    Subclasses define :meth:`apply`; ``ratio`` names the log-ratio it reads (``"mismatch"``,
+    ``"combined"`` or ``"drift"``).
+    """
+
+    ratio: RatioName = field(default="mismatch", kw_only=True)
+
+    def __post_init__(self) -> None:
+        check_choice("ratio", self.ratio, RATIOS)
+
+    def apply(
+        self, log_ratio: torch.Tensor, valid: torch.Tensor
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """``(mask, weight)`` on the tokens; ``None`` for the part the correction has not."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class _Band(Correction):
+    low: float = 0.0
+    high: float = math.inf
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_band(self.low, self.high)
+
+
+@dataclass(frozen=True)
+class TokenBand(_Band):
+    """Keep the tokens whose ratio is in ``[low, high]``: :func:`token_band_mask` (token MIS, IcePop)."""
+
+    def apply(self, log_ratio: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return token_band_mask(log_ratio, valid, self.low, self.high), None
+
+
+@dataclass(frozen=True)
+class SequenceBand(_Band):
+    """Keep the sequences whose product ratio is in ``[low, high]``: :func:`sequence_band_mask`."""
+
+    def apply(self, log_ratio: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return sequence_band_mask(log_ratio, valid, self.low, self.high), None
+
+
+@dataclass(frozen=True)
+class GeometricSequenceBand(_Band):
+    """Keep the sequences whose geometric-mean ratio is in the band: :func:`geometric_sequence_mask`."""
+
+    low: float = 0.99
+    high: float = 1.01
+
+    def apply(self, log_ratio: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return geometric_sequence_mask(log_ratio, valid, self.low, self.high), None
+
+
+@dataclass(frozen=True)
+class AnyTokenOutside(_Band):
+    """Drop a sequence when any of its tokens leaves ``[low, high]``: :func:`any_token_outside_mask`."""
+
+    def apply(self, log_ratio: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return any_token_outside_mask(log_ratio, valid, self.low, self.high), None
+
+
+@dataclass(frozen=True)
+class TruncatedIS(Correction):
+    """Weight each token by ``min(ratio, cap)``: :func:`truncated_is_weight` (TIS), not a mask."""
+
+    cap: float = 2.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_positive("cap", self.cap)
+
+    def apply(self, log_ratio: torch.Tensor, valid: torch.Tensor) -> tuple[None, torch.Tensor]:
+        return None, truncated_is_weight(log_ratio, valid, self.cap)

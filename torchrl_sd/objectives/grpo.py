@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from torch import distributions as d
 from torchrl.objectives.llm import GRPOLoss
 from torchrl.objectives.llm.grpo import GRPOLossOutput
 
 from torchrl_sd.checks import check_choice, check_keywords
+from torchrl_sd.corrections import Correction, drift_log_ratio, mismatch_log_ratio
 from torchrl_sd.criteria import DropoutCriterion
 from torchrl_sd.masks import (
     ON_EMPTY,
@@ -30,16 +34,26 @@ class SDGRPOLossOutput(GRPOLossOutput):
     ``kept_fraction`` is the share of GRPO's valid tokens that the dropout indicator keeps,
     ``kept_ratio_max`` and ``kept_ratio_min`` the range of the kept tokens' ratios (``-inf`` and
     ``inf`` when none is kept), all from the forward's own actor pass; they are ``None`` when
-    ``delta`` is ``None``.
+    ``delta`` is ``None`` and no correction is set. ``correction_kept_fraction`` is the share
+    of GRPO's valid tokens that the correction's masks keep and
+    ``correction_kept_sequence_fraction`` the share of sequences with a valid token that keep at
+    least one; ``None`` without a correction.
     """
 
     kept_fraction: torch.Tensor | None = None
     kept_ratio_max: torch.Tensor | None = None
     kept_ratio_min: torch.Tensor | None = None
+    correction_kept_fraction: torch.Tensor | None = None
+    correction_kept_sequence_fraction: torch.Tensor | None = None
 
 
 #: The statistics :class:`SDGRPOLoss` adds to GRPO's output.
 GRPO_DIAGNOSTIC_KEYS: tuple[str, ...] = ("kept_fraction", "kept_ratio_max", "kept_ratio_min")
+#: The statistics :class:`SDGRPOLoss` adds with a correction.
+CORRECTION_DIAGNOSTIC_KEYS: tuple[str, ...] = (
+    "correction_kept_fraction",
+    "correction_kept_sequence_fraction",
+)
 
 
 class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
@@ -113,6 +127,13 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
 
     output_type = SDGRPOLossOutput
 
+    @dataclass
+    class _AcceptedKeys(GRPOLoss._AcceptedKeys):
+        """GRPO's keys and ``trainer_log_probs``, the trainer's log-probabilities of the sampled
+        tokens under the behaviour parameters (optional; read when present)."""
+
+        trainer_log_probs: NestedKey = "trainer_log_probs"
+
     def __init__(
         self,
         actor_network: Any = None,
@@ -120,17 +141,29 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
         delta: float | torch.Tensor | DropoutCriterion | None = 1.0,
         side: Side = "both",
         on_empty: OnEmpty = "keep_all",
+        correction: Correction | Sequence[Correction] | None = None,
         **kwargs: Any,
     ) -> None:
         check_keywords(type(self).__name__, kwargs, accepted_keywords(type(self)), {"rho": "delta"})
         check_choice("side", side, SIDES)
         check_choice("on_empty", on_empty, ON_EMPTY)
         self._check_dropout_threshold(delta)
+        corrections = () if correction is None else correction
+        if isinstance(corrections, Correction):
+            corrections = (corrections,)
+        for item in corrections:
+            if not isinstance(item, Correction):
+                raise TypeError(
+                    "correction must be a torchrl_sd.corrections.Correction (TokenBand, "
+                    f"SequenceBand, ...), a sequence of them or None, got {item!r}."
+                )
         super().__init__(actor_network, **kwargs)
         self.delta = delta
         self.side = side
         self.on_empty = on_empty
+        self.corrections: tuple[Correction, ...] = tuple(corrections)
         self._pass_statistics: dict[str, torch.Tensor] | None = None
+        self._pass_weight: torch.Tensor | None = None
 
     @property
     def diagnostic_keys(self) -> tuple[str, ...]:
@@ -145,15 +178,17 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
             keys.append("kl_to_ref")
         if self.kl_to_inference_coeff is not None:
             keys.append("kl_to_inference")
-        if self.delta is not None:
+        if self.delta is not None or self.corrections:
             keys.extend(GRPO_DIAGNOSTIC_KEYS)
+        if self.corrections:
+            keys.extend(CORRECTION_DIAGNOSTIC_KEYS)
         return tuple(keys)
 
     def forward(self, tensordict: TensorDictBase) -> SDGRPOLossOutput:
         """GRPO's forward over the kept tokens; the kept tokens' statistics added to its output."""
-        self._pass_statistics = None
+        self._pass_statistics = self._pass_weight = None
         out = super().forward(tensordict)
-        statistics, self._pass_statistics = self._pass_statistics, None
+        statistics, self._pass_statistics, self._pass_weight = self._pass_statistics, None, None
         for key, value in (statistics or {}).items():
             setattr(out, key, value)
         return out
@@ -161,14 +196,37 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
     def _log_weight(
         self, tensordict: TensorDictBase, adv_shape: torch.Size
     ) -> tuple[torch.Tensor, d.Distribution, torch.Tensor, torch.Tensor]:
-        """GRPO's log-ratio and token mask; the mask ANDed with the dropout indicator.
+        """GRPO's log-ratio and token mask; the mask ANDed with the dropout and correction masks.
 
-        The log-ratio of a dropped token is selected to 0 before GRPO exponentiates it.
+        With ``trainer_log_probs`` in ``tensordict`` the log-ratio is the drift. The log-ratio of
+        a dropped token is selected to 0 before GRPO exponentiates it; a correction's weight is
+        kept for :meth:`_compute_policy_objective`.
         """
         log_weight, dist, kl_approx, mask = super()._log_weight(tensordict, adv_shape)
-        if self.delta is None:
+        trainer = tensordict.get(
+            self.tensor_keys.trainer_log_probs,
+            None,
+            as_padded_tensor=True,
+            padding_side="left",
+            padding_value=0.0,
+        )
+        if trainer is not None:
+            if trainer.shape != mask.shape or trainer.requires_grad:
+                raise ValueError(
+                    f"{self.tensor_keys.trainer_log_probs} must have the shape of the sampled "
+                    f"tokens {tuple(mask.shape)} and no gradient, got {tuple(trainer.shape)}."
+                )
+            mask = mask & torch.isfinite(trainer)
+            log_prob = tensordict.get("_cur_log_prob")
+            log_weight = drift_log_ratio(log_prob, trainer, mask).unsqueeze(-1)
+        if self.delta is None and not self.corrections:
             return log_weight, dist, kl_approx, mask
-        kept = self._kept_tokens(log_weight.detach(), tensordict, mask)
+        keep = mask
+        if self.delta is not None:
+            keep = self._kept_tokens(log_weight.detach(), tensordict, mask)
+        with torch.no_grad():
+            correction_keep, weight = self._correction(tensordict, log_weight, trainer, mask)
+        kept = apply_on_empty(keep & correction_keep, mask, self.on_empty)
         with torch.no_grad():
             # from the pass that the forward makes anyway: no second actor forward
             ratio = log_weight.detach().squeeze(-1).exp()
@@ -177,13 +235,60 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
                 "kept_ratio_max": masked_max(ratio, kept),
                 "kept_ratio_min": masked_min(ratio, kept),
             }
+            if self.corrections:
+                sequences = mask.any(-1)
+                self._pass_statistics["correction_kept_fraction"] = correction_keep.sum().to(
+                    ratio.dtype
+                ) / mask.sum().clamp_min(1)
+                self._pass_statistics["correction_kept_sequence_fraction"] = (
+                    correction_keep.any(-1) & sequences
+                ).sum().to(ratio.dtype) / sequences.sum().clamp_min(1)
+        self._pass_weight = weight
         log_weight = torch.where(kept.unsqueeze(-1), log_weight, 0)
         return log_weight, dist, kl_approx, kept
+
+    def _correction(
+        self,
+        tensordict: TensorDictBase,
+        log_weight: torch.Tensor,
+        trainer: torch.Tensor | None,
+        valid: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The corrections' mask (ANDed) and weight (multiplied; ``None`` without one)."""
+        log_ratio = log_weight.detach().squeeze(-1)
+        ratios = {"combined": log_ratio, "drift": log_ratio, "mismatch": log_ratio}
+        if trainer is not None:
+            sampler = tensordict.get(
+                self.tensor_keys.sample_log_prob,
+                as_padded_tensor=True,
+                padding_side="left",
+                padding_value=0.0,
+            )
+            log_prob = tensordict.get("_cur_log_prob").detach()
+            ratios["mismatch"] = mismatch_log_ratio(trainer, sampler, valid)
+            ratios["combined"] = torch.where(valid, log_prob - torch.where(valid, sampler, 0), 0)
+        keep, weight = valid, None
+        for correction in self.corrections:
+            mask, factor = correction.apply(ratios[correction.ratio], valid)
+            if mask is not None:
+                keep = keep & mask
+            if factor is not None:
+                weight = factor if weight is None else weight * factor
+        return keep, weight
+
+    def _compute_policy_objective(
+        self, log_weight: torch.Tensor, advantage: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """GRPO's per-token objective, times the correction's detached weight when it has one."""
+        loss, clip_fraction = super()._compute_policy_objective(log_weight, advantage)
+        if self._pass_weight is not None:
+            loss = loss * self._pass_weight.unsqueeze(-1)
+        return loss, clip_fraction
 
     def _kept_tokens(
         self, log_weight: torch.Tensor, tensordict: TensorDictBase, valid: torch.Tensor
     ) -> torch.Tensor:
-        """The tokens of GRPO's mask ``valid`` that pass the dropout criterion, ``on_empty`` applied."""
+        """The tokens of GRPO's mask ``valid`` that pass the dropout criterion (before ``on_empty``)."""
         if isinstance(self.delta, DropoutCriterion):
             advantage = None
             if self.delta.needs_advantage:
@@ -192,7 +297,7 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
             keep = self.delta(log_weight, advantage, valid.unsqueeze(-1), self.side)
         else:
             keep = ratio_dropout_mask(log_weight, self.delta, self.side)
-        return apply_on_empty(keep.squeeze(-1), valid, self.on_empty)
+        return keep.squeeze(-1) & valid
 
     @torch.no_grad()
     def dropout_mask(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -149,7 +149,7 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
         check_choice("on_empty", on_empty, ON_EMPTY)
         self._check_dropout_threshold(delta)
         corrections = () if correction is None else correction
-        if isinstance(corrections, Correction):
+        if not isinstance(corrections, (list, tuple)):
             corrections = (corrections,)
         for item in corrections:
             if not isinstance(item, Correction):

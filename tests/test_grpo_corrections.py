@@ -325,3 +325,23 @@ def test_trainer_log_probs_of_the_wrong_shape_are_refused():
     batch["trainer_log_probs"] = batch["trainer_log_probs"][:, :-1].clone()
     with pytest.raises(ValueError, match="trainer_log_probs"):
         SDGRPOLoss(policy, delta=None, correction=TokenBand(0.8, 1.25))(batch)
+
+
+def test_a_sequence_of_only_padding_counts_in_no_kept_fraction():
+    policy = TokenPolicy()
+    batch = make_batch(policy)
+    batch["mask"][-1] = False  # a sequence with no valid token
+    batch["tokens", "full"][-1] = -100
+    out = SDGRPOLoss(policy, delta=None, correction=TokenBand(0.8, 1.25), entropy_bonus=False)(
+        batch
+    )
+    log_r, log_m, _ = ratios(policy, batch)
+    valid = batch["mask"]
+    keep, _ = hand_token_band(log_m, valid)
+    assert valid.any(-1).sum() < BATCH and 0 < keep.sum() < valid.sum()
+    torch.testing.assert_close(
+        out.correction_kept_sequence_fraction, keep.any(-1).sum() / valid.any(-1).sum()
+    )
+    torch.testing.assert_close(out.correction_kept_fraction, keep.sum() / valid.sum())
+    expected = hand_objective(log_r, batch["advantage"].squeeze(-1), keep)
+    torch.testing.assert_close(out.loss_objective, expected)

@@ -76,6 +76,25 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
     overflowing ratio cannot make the backward pass NaN. ``delta=None`` gives exactly
     :class:`~torchrl.objectives.llm.GRPOLoss`.
 
+    An off-policy correction of :mod:`torchrl_sd.corrections` (``correction=``) adds its mask
+    :math:`k_t` and its detached weight :math:`w_t` (1 without one):
+
+    .. math::
+
+        L_\pi = -\frac{\sum_t m_t k_t w_t \min(r_t A_t, \operatorname{clip}(r_t,
+                1-\epsilon_{low}, 1+\epsilon_{high}) A_t)}{\max(\sum_t m_t k_t, 1)}
+
+    so a dropped token leaves the normaliser, and ``on_empty`` applies to the tokens that both
+    keep. The weight multiplies the clipped objective only (not the entropy bonus or the KL
+    penalties). The ratios: with the trainer's log-probabilities of the sampled tokens under the
+    behaviour parameters in the tensordict (key ``trainer_log_probs``, see :meth:`set_keys`),
+    GRPO's ratio becomes the drift :math:`r = \pi_\theta / \pi_{old,trainer}` and a
+    correction reads the mismatch :math:`m = \pi_{old,trainer} / \pi_{sampler}` (or the drift,
+    or the combined :math:`\pi_\theta / \pi_{sampler}`, as its ``ratio`` says); a token the
+    trainer gives a non-finite log-probability leaves the loss. Without that key, only the
+    sampler's log-probability (``sample_log_prob``) is stored, as in TorchRL's GRPO recipe, and
+    every ratio, the "mismatch" included, is the combined one.
+
     Args:
         actor_network: the language-model policy, as for
             :class:`~torchrl.objectives.llm.GRPOLoss`.
@@ -90,11 +109,17 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
         on_empty: when no token is kept, ``"keep_all"`` (default) keeps every token of GRPO's
             mask; ``"skip"`` makes the masked terms zero (``ESS`` is then NaN, as GRPO's own
             when its mask is empty).
+        correction: a :class:`~torchrl_sd.corrections.Correction` (``TokenBand``,
+            ``SequenceBand``, ``GeometricSequenceBand``, ``AnyTokenOutside``, ``TruncatedIS``),
+            a list or tuple of them (masks ANDed, weights multiplied), or ``None`` (default).
+            It acts on top of ``delta``: pass ``delta=None`` for the correction alone.
         **kwargs: forwarded to :class:`~torchrl.objectives.llm.GRPOLoss` (``clip_epsilon``,
             ``kl_mask_threshold``, ``aggregation``, ``masking_strategy``, ...).
 
     The output is an :class:`SDGRPOLossOutput`: GRPO's fields and ``kept_fraction``,
-    ``kept_ratio_max`` and ``kept_ratio_min``, from the actor pass the forward already makes
+    ``kept_ratio_max`` and ``kept_ratio_min`` (over the tokens the loss keeps) and, with a
+    correction, ``correction_kept_fraction`` and ``correction_kept_sequence_fraction``, from the
+    actor pass the forward already makes
     (:attr:`diagnostic_keys` names every logged statistic). The kept tokens themselves are read
     with :meth:`dropout_mask`.
 
@@ -123,6 +148,19 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
         >>> out.loss_objective.backward()
         >>> float(out.kept_fraction), round(float(out.kept_ratio_max), 4)
         (0.75, 1.0138)
+
+        With the trainer's log-probabilities, IcePop's band on the mismatch and TIS:
+
+        >>> from torchrl_sd.corrections import TokenBand, TruncatedIS
+        >>> data["trainer_log_probs"] = torch.tensor([[-1.4, -1.4, -1.2, -2.2]]).expand(2, 4)
+        >>> loss = SDGRPOLoss(TokenPolicy(2, 4, 4), delta=None, entropy_bonus=False,
+        ...                   correction=[TokenBand(0.5, 5.0), TruncatedIS(2.0)])
+        >>> loss.dropout_mask(data)  # m = 1, 1, 0.55, 0.45
+        tensor([[ True,  True,  True, False],
+                [ True,  True,  True, False]])
+        >>> out = loss(data)
+        >>> float(out.correction_kept_fraction), float(out.correction_kept_sequence_fraction)
+        (0.75, 1.0)
     """
 
     output_type = SDGRPOLossOutput

@@ -31,7 +31,8 @@ from torchrl_sd.stats import masked_max, masked_min
 class SDGRPOLossOutput(GRPOLossOutput):
     """:class:`~torchrl.objectives.llm.GRPOLossOutput` and the kept tokens' ratio statistics.
 
-    ``kept_fraction`` is the share of GRPO's valid tokens that the dropout indicator keeps,
+    ``kept_fraction`` is the share of GRPO's valid tokens that the loss keeps (the dropout
+    indicator and the correction's masks),
     ``kept_ratio_max`` and ``kept_ratio_min`` the range of the kept tokens' ratios (``-inf`` and
     ``inf`` when none is kept), all from the forward's own actor pass; they are ``None`` when
     ``delta`` is ``None`` and no correction is set. ``correction_kept_fraction`` is the share
@@ -342,7 +343,8 @@ class SDGRPOLoss(DropoutThresholdMixin, GRPOLoss):
         """The boolean mask of the tokens this loss keeps on ``tensordict``, shaped ``[*B, T]``.
 
         Computed with the current parameters, within GRPO's token mask, with ``on_empty``
-        applied; without dropout (``delta=None``) it is GRPO's token mask.
+        applied, the correction's masks included; without dropout (``delta=None``) or correction
+        it is GRPO's token mask.
         """
         *_, kept = self._log_weight(tensordict.copy(), adv_shape=tensordict.batch_size)
         return kept

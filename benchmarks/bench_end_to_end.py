@@ -78,6 +78,7 @@ def load_recipe() -> ModuleType:
     spec = importlib.util.spec_from_file_location("recipe_train", ROOT / "recipes" / "train.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 

@@ -56,7 +56,10 @@ def test_the_fixed_criterion_is_the_paper_s_delta():
             ("algo=sd_ppo_variance", "algo.dropout.variance_target=0"),
             r"algo\.dropout\.variance_target.*\b0\b",
         ),
-        (("algo=sd_ppo_adaptive", "algo.dropout.delta=null"), r"algo\.dropout\.delta.*None"),
+        (
+            ("algo=sd_ppo_adaptive", "algo.dropout.delta=null"),
+            r"algo\.dropout\.delta, which is null",
+        ),
         (
             ("algo=sd_ppo_adaptive", "algo.dropout.adaptive_target=1"),
             r"algo\.dropout\.adaptive_target.*\b1\b",
@@ -65,7 +68,7 @@ def test_the_fixed_criterion_is_the_paper_s_delta():
             ("algo=sd_trpo", "algo.dropout.criterion=variance"),
             r"algo\.dropout\.criterion.*'variance'",
         ),
-        (("algo=trpo", "algo.dropout.criterion=adaptive"), r"algo\.dropout\.rho.*None"),
+        (("algo=trpo", "algo.dropout.criterion=adaptive"), r"algo\.dropout\.rho, which is null"),
     ],
 )
 def test_bad_criterion_settings_are_one_line_errors(overrides, message):

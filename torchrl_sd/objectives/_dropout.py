@@ -614,15 +614,19 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         td_out.update(
             self._diagnostics(tensordict, advantage, log_weight, log_is_weight, valid, kept)
         )
-        torchrl_statistics = self._torchrl_statistics(log_weight, log_is_weight)
-        torchrl_statistics["kl_approx"] = kl_approx.mean()
-        for key in TORCHRL_STATISTIC_KEYS:
-            # the parent saw the dropped samples' log-ratio at 0: TorchRL's statistics are set
-            # again from the actor's pass; without dropout the parent's own values stand
-            from_torchrl = key in td_out.keys()
-            if (from_torchrl and kept is not None) or (
-                not from_torchrl and key in ADDED_STATISTIC_KEYS
-            ):
+        # the parent saw the dropped samples' log-ratio at 0: TorchRL's statistics are set again
+        # from the actor's pass; without dropout the parent's own values stand, and only those
+        # it lacks are computed
+        missing = [
+            key
+            for key in TORCHRL_STATISTIC_KEYS
+            if (kept is not None and key in td_out.keys())
+            or (key in ADDED_STATISTIC_KEYS and key not in td_out.keys())
+        ]
+        if missing:
+            torchrl_statistics = self._torchrl_statistics(log_weight, log_is_weight)
+            torchrl_statistics["kl_approx"] = kl_approx.mean()
+            for key in missing:
                 td_out.set(key, torchrl_statistics[key])
         return td_out
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import pandas as pd
@@ -11,12 +10,7 @@ import pandas as pd
 from torchrl_sd.report import stats
 from torchrl_sd.report.cells import Cells
 from torchrl_sd.report.reference import atari_reference_scores, env_key
-from torchrl_sd.report.tables import (
-    estimate_interval_text,
-    frame,
-    markdown,
-    method_note,
-)
+from torchrl_sd.report.tables import frame, interval_text, markdown, method_note
 
 AGGREGATE_COLUMNS: tuple[str, ...] = tuple(
     "group normalisation metric algo baseline estimate ci_low ci_high n_tasks n_runs".split()
@@ -25,15 +19,8 @@ AGGREGATE_COLUMNS: tuple[str, ...] = tuple(
 GROUP_METRICS: tuple[str, ...] = ("iqm", "mean", "median")
 POI = "probability_of_improvement"
 MIN_MAX = "min-max normalised per task"
-
-
-@dataclass
-class ScoreGroup:
-    """Normalised final returns of one group of tasks: label -> task -> scores of its runs."""
-
-    name: str
-    normalisation: str
-    scores: dict[str, dict[str, list[float]]]
+#: A group of tasks: its name, normalisation and scores (label -> task -> scores of its runs).
+ScoreGroup = tuple[str, str, dict[str, dict[str, list[float]]]]
 
 
 def normalised_groups(cells: Cells) -> tuple[list[ScoreGroup], list[str]]:
@@ -49,8 +36,7 @@ def normalised_groups(cells: Cells) -> tuple[list[ScoreGroup], list[str]]:
             if not values:
                 continue
             if family == "atari" and env_key(env) in reference:
-                _, random, human = reference[env_key(env)]
-                low, high = random, human
+                _, low, high = reference[env_key(env)]  # random and human
             else:
                 if family == "atari":
                     notes.append(f"{env}: no reference scores, min-max normalised instead")
@@ -62,15 +48,14 @@ def normalised_groups(cells: Cells) -> tuple[list[ScoreGroup], list[str]]:
                 if env in by_env:
                     out.setdefault(label, {})[env] = [(v - low) / (high - low) for v in by_env[env]]
         if out:
-            how = "human-normalised" if family == "atari" else MIN_MAX
-            groups.append(ScoreGroup(family, how, out))
-    non_atari = [group for group in groups if group.name != "atari"]
+            groups.append((family, "human-normalised" if family == "atari" else MIN_MAX, out))
+    non_atari = [group for group in groups if group[0] != "atari"]
     if len(non_atari) > 1:
         merged: dict[str, dict[str, list[float]]] = {}
-        for group in non_atari:
-            for label, by_env in group.scores.items():
+        for _, _, scores in non_atari:
+            for label, by_env in scores.items():
                 merged.setdefault(label, {}).update(by_env)
-        groups.append(ScoreGroup("+".join(g.name for g in non_atari), MIN_MAX, merged))
+        groups.append(("+".join(g[0] for g in non_atari), MIN_MAX, merged))
     return groups, notes
 
 
@@ -87,13 +72,13 @@ def aggregate_table(
         elif pair not in compared:
             compared.append(pair)
     rows: list[dict[str, Any]] = []
-    for group in groups:
-        for label in (la for la in cells.labels if group.scores.get(la)):
-            scores = group.scores[label]
+    for name, normalisation, by_label in groups:
+        for label in (la for la in cells.labels if by_label.get(la)):
+            scores = by_label[label]
             for metric in GROUP_METRICS:
                 estimate, low, high = stats.aggregate_interval(scores, metric, reps, seed)
                 rows.append(
-                    {"group": group.name, "normalisation": group.normalisation, "metric": metric}
+                    {"group": name, "normalisation": normalisation, "metric": metric}
                     | {"algo": label, "estimate": estimate, "ci_low": low, "ci_high": high}
                     | {"n_tasks": len(scores), "n_runs": sum(len(v) for v in scores.values())}
                 )
@@ -104,21 +89,19 @@ def aggregate_table(
         raw = cells.finals_by_task(envs)
         for variant, baseline in compared:
             x, y = raw.get(variant, {}), raw.get(baseline, {})
-            common = set(x) & set(y)
-            if not common:
-                continue
-            estimate, low, high, n_tasks = stats.probability_of_improvement(x, y, reps, seed)
-            rows.append(
-                {"group": name, "normalisation": "none (raw final returns)", "metric": POI}
-                | {"algo": variant, "baseline": baseline, "estimate": estimate}
-                | {"ci_low": low, "ci_high": high, "n_tasks": n_tasks}
-                | {"n_runs": sum(len(x[t]) + len(y[t]) for t in common)}
-            )
+            if common := set(x) & set(y):
+                estimate, low, high, n_tasks = stats.probability_of_improvement(x, y, reps, seed)
+                rows.append(
+                    {"group": name, "normalisation": "none (raw final returns)", "metric": POI}
+                    | {"algo": variant, "baseline": baseline, "estimate": estimate}
+                    | {"ci_low": low, "ci_high": high, "n_tasks": n_tasks}
+                    | {"n_runs": sum(len(x[t]) + len(y[t]) for t in common)}
+                )
     return frame(rows, AGGREGATE_COLUMNS), notes
 
 
-def _interval(metric: str) -> Any:
-    return lambda m: estimate_interval_text(m[metric])
+def _interval(row: dict[str, Any]) -> str:
+    return interval_text("{:.3f}".format, row["estimate"], row["ci_low"], row["ci_high"])
 
 
 #: The tables of ``aggregates.md``: a group's metrics per algorithm, and P(X > Y) per pair.
@@ -126,15 +109,15 @@ GROUP_TABLE = {
     "algo": lambda m: m["iqm"]["algo"],
     "tasks": lambda m: str(m["iqm"]["n_tasks"]),
     "runs": lambda m: str(m["iqm"]["n_runs"]),
-    "IQM [95% CI]": _interval("iqm"),
-    "mean [95% CI]": _interval("mean"),
-    "median [95% CI]": _interval("median"),
+} | {
+    f"{name} [95% CI]": lambda m, key=key: _interval(m[key])
+    for name, key in (("IQM", "iqm"), ("mean", "mean"), ("median", "median"))
 }
 POI_TABLE = {
     "pair": lambda r: f"P({r['algo']} > {r['baseline']})",
     "tasks": lambda r: str(r["n_tasks"]),
     "runs": lambda r: str(r["n_runs"]),
-    "P(X > Y) [95% CI]": estimate_interval_text,
+    "P(X > Y) [95% CI]": _interval,
 }
 
 
@@ -142,16 +125,15 @@ def render_aggregates(table: pd.DataFrame, notes: list[str], reps: int, seed: in
     """``aggregates.md``."""
     lines = ["# Aggregate statistics", "", method_note(reps, seed)]
     for group in dict.fromkeys(table["group"]):
-        rows = table[table["group"] == group].to_dict("records")
+        rows = table[table["group"] == group]
         by_algo: dict[str, dict[str, dict[str, Any]]] = {}
-        for row in (r for r in rows if r["metric"] != POI):
+        for row in (r for r in rows.to_dict("records") if r["metric"] != POI):
             by_algo.setdefault(row["algo"], {})[row["metric"]] = row
-        metrics = pd.DataFrame(list(by_algo.values()))
         if by_algo:
             normalisation = next(iter(by_algo.values()))["iqm"]["normalisation"]
-            lines += ["", f"## {group}: {normalisation}", "", markdown(metrics, GROUP_TABLE)]
-        poi = table[(table["group"] == group) & (table["metric"] == POI)]
-        if len(poi):
+            metrics = markdown(pd.DataFrame(list(by_algo.values())), GROUP_TABLE)
+            lines += ["", f"## {group}: {normalisation}", "", metrics]
+        if len(poi := rows[rows["metric"] == POI]):
             lines += ["", f"### {group}: probability of improvement", "", markdown(poi, POI_TABLE)]
     if not len(table):
         lines += ["", "No counted runs: nothing to aggregate."]

@@ -21,7 +21,6 @@ class Cell:
     family: str
     label: str
     baseline: str
-    runs: list[Run] = field(default_factory=list)
     counted: list[Run] = field(default_factory=list)
     mean: float | None = None
     std: float | None = None
@@ -50,8 +49,6 @@ class Cells:
     family: dict[str, str]
     #: variant label -> the label of its baseline column
     pairs: dict[str, str]
-    #: label -> the label heading its group of columns (the baseline, or itself)
-    group: dict[str, str]
     include_unfinished: bool
     notes: list[str]
     #: bootstrap replicates and seed of every interval of the report
@@ -64,12 +61,8 @@ class Cells:
 
     def in_order(self, envs: list[str] | None = None) -> list[Cell]:
         """The cells of ``envs`` (default: all), row by row, in column order."""
-        return [
-            c
-            for env in (self.envs if envs is None else envs)
-            for la in self.labels
-            if (c := self.get(env, la))
-        ]
+        envs = self.envs if envs is None else envs
+        return [c for env in envs for la in self.labels if (c := self.get(env, la))]
 
     def labels_in(self, family: str) -> list[str]:
         """The labels with a run in ``family``, in column order."""
@@ -92,22 +85,13 @@ class Cells:
     def finals_by_task(self, envs: list[str]) -> dict[str, dict[str, list[float]]]:
         """label -> env -> the final returns of the counted runs."""
         out: dict[str, dict[str, list[float]]] = {}
-        for cell in self.in_order(envs):
-            if cell.counted:
-                out.setdefault(cell.label, {})[cell.env] = [r.final_return for r in cell.counted]
+        for cell in (c for c in self.in_order(envs) if c.counted):
+            out.setdefault(cell.label, {})[cell.env] = [r.final_return for r in cell.counted]
         return out
 
 
-def mean_interval(values: list[float], reps: int, seed: int) -> tuple[float | None, float | None]:
-    """The 95% bootstrap interval of the mean of ``values``; ``(None, None)`` for fewer than 2."""
-    if len(values) < 2:
-        return None, None
-    _, low, high = stats.bootstrap_mean_interval(values, reps=reps, seed=seed)
-    return float(low), float(high)
-
-
-def _pair_labels(runs: list[Run]) -> tuple[dict[str, str], dict[str, str], list[str]]:
-    """variant label -> baseline label, label -> group head, and notes on unpaired variants."""
+def _pair_labels(runs: list[Run]) -> tuple[dict[str, str], list[str]]:
+    """variant label -> baseline label, and notes on unpaired variants."""
     algo_of = {run.label: run.algo for run in runs}
     base_of = {run.label: run.baseline for run in runs}
     pairs, notes = {}, []
@@ -124,7 +108,7 @@ def _pair_labels(runs: list[Run]) -> tuple[dict[str, str], dict[str, str], list[
             pairs[label] = candidates[0]
         elif candidates:
             notes.append(f"{label}: several {baseline} columns, so it is not paired with one")
-    return pairs, {label: pairs.get(label, label) for label in algo_of}, notes
+    return pairs, notes
 
 
 def _differing_algo_keys(runs: list[Run]) -> list[str]:
@@ -134,9 +118,7 @@ def _differing_algo_keys(runs: list[Run]) -> list[str]:
         if not isinstance(node, dict):
             return {prefix: repr(node)}
         return {
-            k: v
-            for key, value in node.items()
-            for k, v in flatten(value, f"{prefix}.{key}").items()
+            k: v for key, val in node.items() for k, v in flatten(val, f"{prefix}.{key}").items()
         }
 
     flats = [flatten(run.config.get("algo", {}), "algo") for run in runs]
@@ -144,59 +126,56 @@ def _differing_algo_keys(runs: list[Run]) -> list[str]:
     return sorted(k for k in keys if len({flat.get(k) for flat in flats}) > 1)
 
 
-def _cell_statistics(cell: Cell, reps: int, seed: int) -> None:
-    finals = [r.final_return for r in cell.counted]
-    cell.mean, cell.std = stats.mean_std(finals)
-    cell.ci_low, cell.ci_high = mean_interval(finals, reps, seed)
-    evals = [r.final_eval_return for r in cell.counted if r.final_eval_return is not None]
-    cell.n_eval = len(evals)
-    cell.eval_mean, cell.eval_std = stats.mean_std(evals)
-    cell.eval_ci_low, cell.eval_ci_high = mean_interval(evals, reps, seed)
-    frames = [r.final_frames for r in cell.counted if r.final_frames is not None]
-    cell.frames_min, cell.frames_max = (min(frames), max(frames)) if frames else (None, None)
-
-
 def build_cells(
     runs: list[Run], include_unfinished: bool = False, reps: int = 5000, seed: int = 0
 ) -> Cells:
     """The runs with a readable config grouped into cells, with their statistics."""
     placed = [run for run in runs if run.label is not None and run.env is not None]
-    pairs, group, notes = _pair_labels(placed)
+    pairs, notes = _pair_labels(placed)
+    group = {run.label: pairs.get(run.label, run.label) for run in placed}  # its group's head
     family = {run.env: run.family for run in placed}
+    algo = {run.label: run.algo for run in placed}
     cells: dict[tuple[str, str], Cell] = {}
     for run in placed:
         baseline = pairs.get(run.label, run.label if run.algo == run.baseline else run.baseline)
         cell = cells.setdefault(
             (run.env, run.label), Cell(run.env, run.family, run.label, baseline)
         )
-        cell.runs.append(run)
         if run.counted(include_unfinished):
             cell.counted.append(run)
         elif run.status != UNFINISHED:
             cell.n_failed += 1
         cell.n_unfinished += run.status == UNFINISHED
     for cell in cells.values():
-        _cell_statistics(cell, reps, seed)
+        finals = [r.final_return for r in cell.counted]
+        evals = [r.final_eval_return for r in cell.counted if r.final_eval_return is not None]
+        cell.n_eval = len(evals)
+        for prefix, values in (("", finals), ("eval_", evals)):
+            summary = (*stats.mean_std(values), *stats.mean_interval(values, reps, seed))
+            for name, value in zip(("mean", "std", "ci_low", "ci_high"), summary, strict=True):
+                setattr(cell, prefix + name, value)
+        frames = [r.final_frames for r in cell.counted if r.final_frames is not None]
+        cell.frames_min, cell.frames_max = (min(frames), max(frames)) if frames else (None, None)
         seeds = [r.seed for r in cell.counted]
         if len(set(seeds)) < len(seeds):
             notes.append(f"{cell.env} / {cell.label}: a seed appears in more than one counted run")
-        differing = _differing_algo_keys(cell.counted)
-        if differing:
+        if differing := _differing_algo_keys(cell.counted):
             notes.append(
                 f"{cell.env} / {cell.label}: the runs differ in {', '.join(differing)}; "
                 "they are pooled (split them with --group-by KEY)"
             )
     for cell in cells.values():
         other = cells.get((cell.env, cell.baseline))
-        if cell.label != cell.baseline and other is not None:
-            if cell.mean is not None and other.mean is not None:
-                cell.better_than_baseline = cell.mean > other.mean
+        if (
+            cell.label != cell.baseline
+            and other is not None
+            and None not in (cell.mean, other.mean)
+        ):
+            cell.better_than_baseline = cell.mean > other.mean
 
     def env_order(env: str) -> tuple:
         index = FAMILIES.index(family[env]) if family[env] in FAMILIES else len(FAMILIES)
         return (index, family[env], paper_env_order().get(env_key(env), 10**6), env)
-
-    algo = {run.label: run.algo for run in placed}
 
     def label_order(label: str) -> tuple:
         head = group[label]
@@ -204,20 +183,10 @@ def build_cells(
         prefix = next((i for i, p in enumerate(VARIANT_PREFIXES) if label.startswith(p)), 3)
         return (index, head, label != head, prefix, label)
 
-    result = Cells(
-        cells,
-        sorted(family, key=env_order),
-        sorted(group, key=label_order),
-        family,
-        pairs,
-        group,
-        include_unfinished,
-        notes,
-        reps,
-        seed,
-    )
-    for env in result.envs:  # bold: per environment and group of columns, the highest mean
-        for head in dict.fromkeys(group[label] for label in result.labels):
+    envs, labels = sorted(family, key=env_order), sorted(group, key=label_order)
+    result = Cells(cells, envs, labels, family, pairs, include_unfinished, notes, reps, seed)
+    for env in envs:  # bold: per environment and group of columns, the highest mean
+        for head in dict.fromkeys(group[label] for label in labels):
             members = [c for c in result.in_order([env]) if group[c.label] == head]
             members = [c for c in members if c.mean is not None]
             if len(members) > 1:

@@ -7,9 +7,18 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from torchrl_sd.report.cells import Cells, mean_interval
-from torchrl_sd.report.runs import Run
-from torchrl_sd.report.tables import frame, kept_text, markdown, method_note, thousands
+from torchrl_sd.report.cells import Cells
+from torchrl_sd.report.stats import mean_interval
+from torchrl_sd.report.tables import (
+    frame,
+    g3,
+    interval_text,
+    kept_text,
+    markdown,
+    method_note,
+    over_runs_text,
+    thousands,
+)
 from torchrl_sd.run_schema import METRIC_COLUMNS
 
 #: The per-run means over iterations of a metrics column (of its log for ``log_*``).
@@ -33,6 +42,15 @@ OVER_TRAINING_MEANS: dict[str, str] = {
     "ratio_deviation": "mean |r − 1|",
     "ratio_deviation_after": "mean |r − 1| after the step",
 }
+#: The columns of a part reduced over its iterations: name -> (metrics column, reduction).
+PART_REDUCTIONS: dict[str, tuple[str, Any]] = {
+    "kept_fraction_mean": ("kept_fraction", np.mean),
+    "kept_fraction_min": ("kept_fraction", np.min),
+    "ratio_max_max": ("ratio_max", np.max),
+    "ratio_min_min": ("ratio_min", np.min),
+    "ratio_max_after_max": ("ratio_max_after", np.max),
+    "ratio_min_after_min": ("ratio_min_after", np.min),
+} | {f"{name}_mean": (name, np.mean) for name in OVER_TRAINING_MEANS}
 OVER_TRAINING_COLUMNS: tuple[str, ...] = (
     *"env algo seed part frames_from frames_to iterations kept_fraction_mean kept_fraction_min "
     "iterations_dropping ratio_max_max ratio_min_min ratio_max_after_max ratio_min_after_min".split(),
@@ -40,28 +58,30 @@ OVER_TRAINING_COLUMNS: tuple[str, ...] = (
 )
 
 
-def run_diagnostic(run: Run, name: str) -> float | None:
-    """The mean over ``run``'s iterations of diagnostic ``name`` (``None`` if never logged)."""
-    values = run.column(name.removeprefix("log_"))
-    if name.startswith("log_"):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            values = np.log(values)
+def _finite_or_none(values: np.ndarray, reduce: Any) -> float | None:
     finite = values[np.isfinite(values)]
-    return float(finite.mean()) if finite.size else None
+    return float(reduce(finite)) if finite.size else None
 
 
 def diagnostics_table(cells: Cells) -> pd.DataFrame:
-    """Per environment and algorithm, each diagnostic's mean, std and interval over runs."""
+    """Per environment and algorithm, each diagnostic's mean, std and interval over runs: of each
+    run's mean over its iterations (of the log for ``log_*``)."""
     rows = []
     for cell in (c for c in cells.in_order() if c.counted):
         row: dict[str, Any] = {"env": cell.env, "algo": cell.label, "n_seeds": len(cell.counted)}
         for name in DIAGNOSTIC_SUMMARIES:
-            values = [v for run in cell.counted if (v := run_diagnostic(run, name)) is not None]
+            values = []
+            for run in cell.counted:
+                column = run.column(name.removeprefix("log_"))
+                if name.startswith("log_"):
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        column = np.log(column)
+                if (value := _finite_or_none(column, np.mean)) is not None:
+                    values.append(value)
             row[f"{name}_mean"] = float(np.mean(values)) if values else None
             row[f"{name}_std"] = float(np.std(values, ddof=1)) if len(values) > 1 else None
-            row[f"{name}_ci_low"], row[f"{name}_ci_high"] = mean_interval(
-                values, cells.reps, cells.seed
-            )
+            interval = mean_interval(values, cells.reps, cells.seed)
+            row[f"{name}_ci_low"], row[f"{name}_ci_high"] = interval
         rows.append(row)
     return frame(rows, DIAGNOSTICS_COLUMNS)
 
@@ -72,13 +92,7 @@ def training_part(frames: np.ndarray, final_frames: float, parts: int) -> np.nda
     >>> training_part(np.array([100.0, 500.0, 501.0, 1000.0]), 1000.0, 2).tolist()
     [0, 0, 1, 1]
     """
-    part = np.ceil(frames * parts / final_frames).astype(int) - 1
-    return np.clip(part, 0, parts - 1)
-
-
-def _extreme(values: np.ndarray, reduce: Any) -> float | None:
-    finite = values[np.isfinite(values)]
-    return float(reduce(finite)) if finite.size else None
+    return np.clip(np.ceil(frames * parts / final_frames).astype(int) - 1, 0, parts - 1)
 
 
 def dropout_over_training_table(cells: Cells, parts: int = TRAINING_PARTS) -> pd.DataFrame:
@@ -94,29 +108,14 @@ def dropout_over_training_table(cells: Cells, parts: int = TRAINING_PARTS) -> pd
             for part in range(parts):
                 index = part_of == part
                 rows.append(
-                    {
-                        "env": cell.env,
-                        "algo": cell.label,
-                        "seed": run.seed,
-                        "part": part + 1,
-                        "frames_from": round(part * final / parts),
-                        "frames_to": round((part + 1) * final / parts),
-                        "iterations": int(index.sum()),
-                        "kept_fraction_mean": _extreme(kept[index], np.mean),
-                        "kept_fraction_min": _extreme(kept[index], np.min),
-                        "iterations_dropping": int((kept[index] < 1.0).sum()),
-                    }
+                    {"env": cell.env, "algo": cell.label, "seed": run.seed, "part": part + 1}
+                    | {"frames_from": round(part * final / parts)}
+                    | {"frames_to": round((part + 1) * final / parts)}
+                    | {"iterations": int(index.sum())}
+                    | {"iterations_dropping": int((kept[index] < 1.0).sum())}
                     | {
-                        f"{n}_max": _extreme(run.column(n)[index], np.max)
-                        for n in ("ratio_max", "ratio_max_after")
-                    }
-                    | {
-                        f"{n}_min": _extreme(run.column(n)[index], np.min)
-                        for n in ("ratio_min", "ratio_min_after")
-                    }
-                    | {
-                        f"{n}_mean": _extreme(run.column(n)[index], np.mean)
-                        for n in OVER_TRAINING_MEANS
+                        key: _finite_or_none(run.column(name)[index], reduce)
+                        for key, (name, reduce) in PART_REDUCTIONS.items()
                     }
                 )
     return frame(rows, OVER_TRAINING_COLUMNS)
@@ -127,20 +126,7 @@ def _range_text(lows: list[float | None], highs: list[float | None]) -> str:
     high = max((v for v in highs if v is not None), default=None)
     if low is None and high is None:
         return ""
-    return "[" + ", ".join("" if v is None else f"{v:.3g}" for v in (low, high)) + "]"
-
-
-def _over_seeds_text(values: list[float], text: Any, reps: int, seed: int) -> str:
-    """The mean of the runs' ``values``; with 2 to 4 runs their range, from 5 on its interval."""
-    if not values:
-        return ""
-    mean = text(float(np.mean(values)))
-    if len(values) == 1:
-        return mean
-    if len(values) < 5:
-        return f"{mean} (range {text(min(values))}–{text(max(values))})"
-    low, high = mean_interval(values, reps, seed)
-    return f"{mean} [{text(low)}, {text(high)}]"
+    return "[" + ", ".join("" if v is None else g3(v) for v in (low, high)) + "]"
 
 
 def _pooled_parts(table: pd.DataFrame, reps: int, seed: int) -> list[dict[str, Any]]:
@@ -149,31 +135,30 @@ def _pooled_parts(table: pd.DataFrame, reps: int, seed: int) -> list[dict[str, A
     for row in table.to_dict("records"):
         parts.setdefault((row["env"], row["algo"], row["part"]), []).append(row)
     pooled = []
-    for key, of in parts.items():
-        kept = [r["kept_fraction_mean"] for r in of if r["kept_fraction_mean"] is not None]
-        least = [r["kept_fraction_min"] for r in of if r["kept_fraction_min"] is not None]
+    for (env, algo, _), of in parts.items():
+
+        def values(name: str, of: list[dict[str, Any]] = of) -> list[float]:
+            return [r[name] for r in of if r[name] is not None]
+
+        kept, least = values("kept_fraction_mean"), values("kept_fraction_min")
+        frames = f"{of[0]['frames_from']:,}-{of[0]['frames_to']:,}"
+        dropping = (
+            f"{sum(r['iterations_dropping'] for r in of)} of {sum(r['iterations'] for r in of)}"
+        )
         pooled.append(
-            {
-                "env": key[0],
-                "algo": key[1],
-                "n": str(len(of)),
-                "frames": f"{of[0]['frames_from']:,}-{of[0]['frames_to']:,}",
-            }
+            {"env": env, "algo": algo, "n": str(len(of)), "frames": frames}
             | {
-                header: _over_seeds_text(
-                    [r[f"{name}_mean"] for r in of if r[f"{name}_mean"] is not None],
-                    (lambda v: thousands(v, 0)) if name == "train_return" else "{:.3g}".format,
+                header: over_runs_text(
+                    values(f"{name}_mean"),
+                    (lambda v: thousands(v, 0)) if name == "train_return" else g3,
                     reps,
                     seed,
                 )
                 for name, header in OVER_TRAINING_MEANS.items()
             }
-            | {
-                "kept": kept_text(float(np.mean(kept))) if kept else "",
-                "least kept": kept_text(min(least)) if least else "",
-                "iterations dropping": f"{sum(r['iterations_dropping'] for r in of)} of "
-                f"{sum(r['iterations'] for r in of)}",
-            }
+            | {"kept": kept_text(float(np.mean(kept))) if kept else ""}
+            | {"least kept": kept_text(min(least)) if least else ""}
+            | {"iterations dropping": dropping}
             | {
                 header: _range_text(
                     [r[f"ratio_min{s}_min"] for r in of], [r[f"ratio_max{s}_max"] for r in of]
@@ -191,7 +176,7 @@ def _summary_text(row: dict[str, Any], name: str) -> str:
     mean, low, high = (row[f"{name}_{s}"] for s in ("mean", "ci_low", "ci_high"))
     if mean is None:
         return ""
-    return f"{mean:.3g}" if low is None else f"{mean:.3g} [{low:.3g}, {high:.3g}]"
+    return g3(mean) if low is None else interval_text(g3, mean, low, high)
 
 
 def render_diagnostics(table: pd.DataFrame, reps: int, seed: int) -> str:

@@ -31,59 +31,46 @@ from torchrl_sd.run_schema import (
 RECORD_SUFFIX = ".run.json.gz"
 RECORD_FORMAT = "torchrl_sd run record"
 RECORD_VERSION = 1
-#: The files of a run directory kept in a record.
-RECORD_FILES: tuple[str, ...] = (CONFIG_FILE, SUMMARY_FILE, METRICS_FILE)
 #: Above this size the archive warns: a record should stay a few hundred kB.
 RECORD_SIZE_WARNING = 500 * 1024
 #: Directories never searched for runs: Hydra's and W&B's own ``config.yaml`` live there.
 _SKIPPED_DIRS = {"wandb", "checkpoints", "__pycache__"}
-
-
-def is_record(path: str | Path) -> bool:
-    """Whether ``path`` names a run record (by its suffix)."""
-    return str(path).endswith(RECORD_SUFFIX)
+#: Environment families in the order of the report.
+FAMILIES: tuple[str, ...] = ("mujoco", "dmc", "atari")
+#: The name prefixes of the variants of a baseline, in column order.
+VARIANT_PREFIXES: tuple[str, ...] = ("sd_", "lsd_", "rsd_")
+COMPLETED, FAILED, UNFINISHED, INVALID = "completed", "failed", "unfinished", "invalid"
 
 
 def find_run_dirs(root: str | Path) -> list[Path]:
     """The run directories and records under ``root``, numbers sorted numerically."""
-    root = Path(root)
-    if is_record(root):
-        return [root]
+    if str(root).endswith(RECORD_SUFFIX):
+        return [Path(root)]
     found = []
     for dirpath, dirnames, filenames in os.walk(root):
         if CONFIG_FILE in filenames:
             found.append(Path(dirpath))
             dirnames[:] = []
             continue
-        found.extend(Path(dirpath) / name for name in filenames if is_record(name))
+        found.extend(Path(dirpath) / name for name in filenames if name.endswith(RECORD_SUFFIX))
         dirnames[:] = [d for d in dirnames if not d.startswith(".") and d not in _SKIPPED_DIRS]
     return sorted(
         found, key=lambda p: [int(x) if x.isdigit() else x for x in re.split(r"(\d+)", str(p))]
     )
 
 
-def make_record(run_dir: Path) -> dict[str, Any]:
-    """The record of a run directory (its files as text; a file it lacks is ``None``)."""
-    files = {name: None for name in RECORD_FILES}
-    for name in filter(lambda name: (run_dir / name).exists(), RECORD_FILES):
-        files[name] = (run_dir / name).read_bytes().decode("utf-8", errors="replace")
-    try:
-        summary = json.loads(files[SUMMARY_FILE] or "{}")
-    except ValueError:  # a torn summary.json: the archiving machine's description instead
-        summary = {}
+def _read_files(run_dir: Path) -> dict[str, str | None]:
+    """The run's files as a record keeps them: text, ``None`` for a file it lacks."""
     return {
-        "format": RECORD_FORMAT,
-        "version": RECORD_VERSION,
-        "source": str(run_dir),
-        "files": files,
-        "machine": summary.get("machine") or machine_description(),
-        "git": summary.get("code") or git_commit(run_dir),
-        "archived_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        name: (run_dir / name).read_bytes().decode("utf-8", errors="replace")
+        if (run_dir / name).exists()
+        else None
+        for name in (CONFIG_FILE, SUMMARY_FILE, METRICS_FILE)
     }
 
 
 def read_record(path: str | Path) -> dict[str, Any]:
-    """A record as written by :func:`write_record` (``ValueError`` if the file is not one)."""
+    """A record as :func:`archive` writes it (``ValueError`` if the file is not one)."""
     try:
         record = json.loads(gzip.decompress(Path(path).read_bytes()))
     except (OSError, EOFError, ValueError) as error:
@@ -93,16 +80,6 @@ def read_record(path: str | Path) -> dict[str, Any]:
     if record.get("version", 0) > RECORD_VERSION:
         raise ValueError(f"{path}: record version {record['version']} is newer than this report's")
     return record
-
-
-def write_record(record: dict[str, Any], path: Path) -> int:
-    """Write ``record`` compressed to ``path`` (through a rename); returns its size in bytes."""
-    data = gzip.compress(json.dumps(record, sort_keys=True).encode(), compresslevel=9, mtime=0)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_bytes(data)
-    os.replace(temporary, path)
-    return len(data)
 
 
 def record_name(run_dir: Path, root: Path) -> str:
@@ -121,7 +98,7 @@ def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int
     written, notes, names = [], [], {}
     for root in map(Path, roots):
         for run_dir in find_run_dirs(root):
-            if is_record(run_dir):
+            if str(run_dir).endswith(RECORD_SUFFIX):
                 notes.append(f"{run_dir}: already a record, skipped")
                 continue
             if not (run_dir / SUMMARY_FILE).exists():
@@ -131,18 +108,29 @@ def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int
             if name in names:
                 raise ValueError(f"{run_dir} and {names[name]} both give the record name {name}")
             names[name] = run_dir
-            size = write_record(make_record(run_dir), to / name)
-            written.append((to / name, size))
-            if size > RECORD_SIZE_WARNING:
-                notes.append(f"{to / name}: {size / 1024:.0f} kB, more than a record should hold")
+            files = _read_files(run_dir)
+            try:
+                summary = json.loads(files[SUMMARY_FILE] or "{}")
+            except ValueError:  # a torn summary.json: the archiving machine's description instead
+                summary = {}
+            record = {"format": RECORD_FORMAT, "version": RECORD_VERSION, "source": str(run_dir)}
+            record |= {
+                "files": files,
+                "machine": summary.get("machine") or machine_description(),
+                "git": summary.get("code") or git_commit(run_dir),
+                "archived_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            }
+            data = json.dumps(record, sort_keys=True).encode()
+            data = gzip.compress(data, compresslevel=9, mtime=0)
+            to.mkdir(parents=True, exist_ok=True)
+            (to / f"{name}.tmp").write_bytes(data)
+            os.replace(to / f"{name}.tmp", to / name)  # never a torn record
+            written.append((to / name, len(data)))
+            if len(data) > RECORD_SIZE_WARNING:
+                notes.append(
+                    f"{to / name}: {len(data) / 1024:.0f} kB, more than a record should hold"
+                )
     return written, notes
-
-
-#: Environment families in the order of the report.
-FAMILIES: tuple[str, ...] = ("mujoco", "dmc", "atari")
-#: The name prefixes of the variants of a baseline, in column order.
-VARIANT_PREFIXES: tuple[str, ...] = ("sd_", "lsd_", "rsd_")
-COMPLETED, FAILED, UNFINISHED, INVALID = "completed", "failed", "unfinished", "invalid"
 
 
 def nested_get(config: Any, dotted: str) -> Any:
@@ -175,35 +163,12 @@ def default_baseline(algo: str) -> str:
     return algo[len(prefix) :]
 
 
-class RunFiles:
-    """The files of a run, from its directory or from its record (``path``)."""
-
-    def __init__(self, path: Path) -> None:
-        self.record = read_record(path) if is_record(path) else None
-        self.path = path
-        #: The run's directory as the report names it (a record's: the one it was written from).
-        self.source = Path(self.record["source"]) if self.record else path
-
-    def text(self, name: str) -> str:
-        """The text of the run's file ``name`` (``FileNotFoundError`` when it has none)."""
-        if self.record is None:
-            return (self.path / name).read_text()
-        text = self.record.get("files", {}).get(name)
-        if text is None:
-            raise FileNotFoundError(f"{self.path} holds no {name}")
-        return text
-
-    def exists(self, name: str) -> bool:
-        """Whether the run has the file ``name``."""
-        if self.record is None:
-            return (self.path / name).exists()
-        return self.record.get("files", {}).get(name) is not None
-
-
-def load_config(text: str) -> tuple[dict[str, Any], list[str]]:
+def load_config(text: str | None) -> tuple[dict[str, Any], list[str]]:
     """``config.yaml`` as plain containers, read literally, and the keys holding an interpolation."""
     from omegaconf import OmegaConf
 
+    if text is None:
+        raise FileNotFoundError("no config.yaml")
     container = OmegaConf.to_container(OmegaConf.create(text), resolve=False)
     if not isinstance(container, dict):
         raise ValueError("config.yaml is not a mapping")
@@ -218,27 +183,15 @@ def load_config(text: str) -> tuple[dict[str, Any], list[str]]:
     return container, interpolated(container, "")
 
 
-def _parse_column(cells: list[str]) -> tuple[np.ndarray, int]:
-    """A column of CSV cells as floats (NaN for an empty cell or one that is not a number)."""
-    values, bad = np.full(len(cells), np.nan), 0
-    for index, cell in enumerate(cells):
-        try:
-            values[index] = float(cell) if cell.strip() else np.nan
-        except ValueError:
-            bad += 1
-    return values, bad
-
-
 def read_metrics_tolerant(text: str) -> tuple[dict[str, np.ndarray], list[str]]:
     """Columns of ``metrics.csv`` as float arrays and warnings (docs/reports.md, "Counted runs")."""
-    warnings = []
     try:
         rows = list(csv.reader(io.StringIO(text, newline="")))
     except csv.Error as error:
         raise ValueError(f"metrics.csv is not CSV ({error})") from error
     if not rows:
         raise ValueError("metrics.csv is empty")
-    header, body = rows[0], [row for row in rows[1:] if row]
+    header, body, warnings = rows[0], [row for row in rows[1:] if row], []
     missing = [name for name in ("frames", "train_return") if name not in header]
     if missing:
         raise ValueError(f"metrics.csv has no {'/'.join(missing)} column")
@@ -248,16 +201,19 @@ def read_metrics_tolerant(text: str) -> tuple[dict[str, np.ndarray], list[str]]:
     if not body:
         raise ValueError("metrics.csv has no rows")
     width = len(header)
-    wrong = sum(len(row) != width for row in body)
-    if wrong:
+    if wrong := sum(len(row) != width for row in body):
         warnings.append(f"metrics.csv: {wrong} row(s) with a wrong number of cells")
         body = [(row + [""] * width)[:width] for row in body]
-    columns, bad_cells = {}, 0
+    columns, bad = {}, 0
     for name, cells in zip(header, zip(*body, strict=True), strict=True):
-        columns[name], bad = _parse_column(list(cells))
-        bad_cells += bad
-    if bad_cells:
-        warnings.append(f"metrics.csv: {bad_cells} cell(s) that are not numbers, read as empty")
+        columns[name] = np.full(len(cells), np.nan)
+        for index, cell in enumerate(cells):
+            try:
+                columns[name][index] = float(cell) if cell.strip() else np.nan
+            except ValueError:  # not a number: empty
+                bad += 1
+    if bad:
+        warnings.append(f"metrics.csv: {bad} cell(s) that are not numbers, read as empty")
     return columns, warnings
 
 
@@ -297,13 +253,11 @@ class Run:
         """Why the run is left out, or ``None`` when it is counted."""
         if self.counted(include_unfinished):
             return None
-        reasons = []
-        if self.status == FAILED:
-            reasons.append("failed" + (f": {self.error}" if self.error else ""))
-        elif self.status == UNFINISHED:
-            reasons.append("unfinished (no summary.json)")
-        elif self.status != COMPLETED:
-            reasons.append(f"status {self.status}")
+        reasons = {
+            FAILED: ["failed" + (f": {self.error}" if self.error else "")],
+            UNFINISHED: ["unfinished (no summary.json)"],
+            COMPLETED: [],
+        }.get(self.status, [f"status {self.status}"])
         return "; ".join(reasons + self.problems)
 
     def column(self, name: str) -> np.ndarray:
@@ -311,29 +265,25 @@ class Run:
         return self.metrics.get(name, np.full(len(self.metrics.get("frames", [])), np.nan))
 
 
-def _read_status(run: Run, files: RunFiles) -> None:
-    if not files.exists(SUMMARY_FILE):
-        run.status = UNFINISHED
-        return
-    try:
-        run.summary = json.loads(files.text(SUMMARY_FILE))
-        run.status = str(run.summary.get("status", INVALID))
-        run.error = run.summary.get("error") or None
-    except (OSError, ValueError, AttributeError) as error:
-        run.status, run.summary = INVALID, {}
-        run.problems.append(f"summary.json unreadable ({type(error).__name__})")
-
-
 def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
     """Read one run directory or record (named by its directory); bad files go to ``problems``."""
+    path = Path(path)
     try:
-        files = RunFiles(Path(path))
-    except ValueError as error:
-        return Run(path=Path(path), status=INVALID, problems=[str(error)])
-    run = Run(path=files.source, status=INVALID, record=files.record)
-    _read_status(run, files)
+        record = read_record(path) if str(path).endswith(RECORD_SUFFIX) else None
+        files = record.get("files", {}) if record else _read_files(path)
+    except (OSError, ValueError) as error:
+        return Run(path=path, status=INVALID, problems=[str(error)])
+    run = Run(path=Path(record["source"]) if record else path, status=UNFINISHED, record=record)
+    if files.get(SUMMARY_FILE) is not None:
+        try:
+            run.summary = json.loads(files[SUMMARY_FILE])
+            run.status = str(run.summary.get("status", INVALID))
+            run.error = run.summary.get("error") or None
+        except (ValueError, AttributeError) as error:
+            run.status, run.summary = INVALID, {}
+            run.problems.append(f"summary.json unreadable ({type(error).__name__})")
     try:
-        run.config, interpolated = load_config(files.text(CONFIG_FILE))
+        run.config, interpolated = load_config(files.get(CONFIG_FILE))
     except Exception as error:
         run.problems.append(f"config.yaml unreadable ({type(error).__name__}: {error})")
         return run
@@ -358,15 +308,15 @@ def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
         if (value := nested_get(run.config, key)) is not None
     ]
     run.label = f"{run.algo}[{','.join(parts)}]" if parts else run.algo
-    try:
-        run.metrics, warnings = read_metrics_tolerant(files.text(METRICS_FILE))
-        run.warnings.extend(warnings)
-    except FileNotFoundError:
+    if files.get(METRICS_FILE) is None:
         run.problems.append("metrics.csv missing")
         return run
-    except (OSError, UnicodeDecodeError, ValueError) as error:
-        run.problems.append(str(error) if isinstance(error, ValueError) else repr(error))
+    try:
+        run.metrics, warnings = read_metrics_tolerant(files[METRICS_FILE])
+    except ValueError as error:
+        run.problems.append(str(error))
         return run
+    run.warnings.extend(warnings)
     run.final_return = final_return(run.metrics["train_return"])
     if run.final_return is None:
         run.problems.append("metrics.csv has no train_return value")

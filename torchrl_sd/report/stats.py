@@ -15,9 +15,7 @@ import numpy as np
 CONFIDENCE = 0.95
 #: The largest number of distinct resamples enumerated exactly (a stratum of 10 runs has 92,378).
 EXACT_LIMIT = 100_000
-
-#: A statistic of resamples: (strata, per stratum the counts of its runs per resample) -> its value
-#: per resample.
+#: (strata, per stratum the counts of its runs per resample) -> the value per resample.
 Statistic = Callable[[list[np.ndarray], list[np.ndarray]], np.ndarray]
 
 
@@ -30,8 +28,7 @@ def mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
     if len(values) == 0:
         return None, None
     array = np.asarray(values, dtype=float)
-    std = float(np.std(array, ddof=1)) if len(array) > 1 else None
-    return float(np.mean(array)), std
+    return float(np.mean(array)), float(np.std(array, ddof=1)) if len(array) > 1 else None
 
 
 @cache
@@ -47,17 +44,11 @@ def resamples_of(n: int) -> tuple[np.ndarray, np.ndarray]:
     return counts, np.array(ways) / n**n
 
 
-def _canonical(stratum: np.ndarray) -> np.ndarray:
-    """The runs of a stratum by their values, so that resamples and seed ignore the runs' order."""
-    rows = stratum.reshape(len(stratum), -1)
-    return stratum[np.lexsort(rows.T[::-1])]  # by the first column, ties by the next
-
-
 def resamples(
     strata: Sequence[np.ndarray], reps: int, seed: int
 ) -> tuple[list[np.ndarray], np.ndarray]:
-    """The resamples of ``strata`` (canonical order): per stratum the counts of its runs, and the
-    probability of each resample; exact up to :data:`EXACT_LIMIT`, else ``reps`` draws."""
+    """Per stratum the counts of its runs per resample, and each resample's probability: exact up
+    to :data:`EXACT_LIMIT` resamples, else ``reps`` draws seeded with ``seed`` and the data."""
     sizes = [len(stratum) for stratum in strata]
     if math.prod(math.comb(2 * n - 1, n) for n in sizes) <= EXACT_LIMIT:
         spaces = [resamples_of(n) for n in sizes]
@@ -81,15 +72,13 @@ def weighted_quantiles(
     columns = values.reshape(len(values), -1)
     order = np.argsort(columns, axis=0, kind="stable")  # NaN last
     ordered = np.take_along_axis(columns, order, axis=0)
-    mass = np.where(np.isnan(ordered), 0.0, weights[order])
-    cumulative = np.cumsum(mass, axis=0)
+    cumulative = np.cumsum(np.where(np.isnan(ordered), 0.0, weights[order]), axis=0)
     total = cumulative[-1]
     out = np.full((len(quantiles), columns.shape[1]), np.nan)
+    found = total > 0
     for row, q in enumerate(quantiles):
-        # A small slack, so that a cumulative weight that is q but for rounding reaches q.
-        reached = cumulative >= q * total - 1e-12
-        first = np.argmax(reached, axis=0)
-        found = total > 0
+        # a small slack, so that a cumulative weight that is q but for rounding reaches q
+        first = np.argmax(cumulative >= q * total - 1e-12, axis=0)
         out[row, found] = ordered[first[found], np.flatnonzero(found)]
     return out.reshape((len(quantiles), *values.shape[1:]))
 
@@ -97,9 +86,11 @@ def weighted_quantiles(
 def interval(
     strata: Sequence[np.ndarray | Sequence[float]], statistic: Statistic, reps: int, seed: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``statistic`` of the runs and its 95% percentile interval over their resamples (exact or
-    bootstrap, as the module says)."""
-    arrays = [_canonical(np.asarray(s, dtype=float)) for s in strata]
+    """``statistic`` of the runs and its 95% percentile interval over their resamples."""
+    arrays = []
+    for stratum in map(lambda s: np.asarray(s, dtype=float), strata):
+        rows = stratum.reshape(len(stratum), -1)  # by value, so that the runs' order is ignored
+        arrays.append(stratum[np.lexsort(rows.T[::-1])])
     counts, weights = resamples(arrays, reps, seed)
     with np.errstate(invalid="ignore", divide="ignore"):  # a mean over no value is NaN
         estimate = statistic(arrays, [np.ones((1, len(a)), dtype=int) for a in arrays])[0]
@@ -157,8 +148,7 @@ def aggregate_interval(
     tasks = [np.asarray(v, dtype=float) for v in scores.values() if len(v)]
     if not tasks:
         raise ValueError("no task has scores")
-    values = interval(tasks, AGGREGATE_STATISTICS[statistic], reps, seed)
-    return tuple(float(v) for v in values)
+    return tuple(float(v) for v in interval(tasks, AGGREGATE_STATISTICS[statistic], reps, seed))
 
 
 def probability_of_improvement(
@@ -209,11 +199,16 @@ def bootstrap_mean_interval(
     if array.ndim not in (1, 2) or array.shape[0] == 0:
         raise ValueError(f"values must be (n_runs,) or (n_runs, n_points), got {array.shape}")
     columns = array.reshape(array.shape[0], -1)
-    mean, low, high = interval(
-        [columns], lambda strata, counts: _nan_mean(strata[0], counts[0]), reps, seed
-    )
-    shape = array.shape[1:]
-    return mean.reshape(shape), low.reshape(shape), high.reshape(shape)
+    bands = interval([columns], lambda strata, counts: _nan_mean(strata[0], counts[0]), reps, seed)
+    return tuple(band.reshape(array.shape[1:]) for band in bands)
+
+
+def mean_interval(values: list[float], reps: int, seed: int) -> tuple[float | None, float | None]:
+    """The 95% interval of the mean of ``values``; ``(None, None)`` for fewer than 2."""
+    if len(values) < 2:
+        return None, None
+    _, low, high = bootstrap_mean_interval(values, reps=reps, seed=seed)
+    return float(low), float(high)
 
 
 def bootstrap_ratio_interval(
@@ -221,8 +216,7 @@ def bootstrap_ratio_interval(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     r""":math:`\bar x / \bar y` per column of two sets of ``(n_runs, n_points)`` curves (NaN
     skipped; each set resampled separately) and its 95% interval."""
-    x = np.asarray(numerator, dtype=float)
-    y = np.asarray(denominator, dtype=float)
+    x, y = np.asarray(numerator, dtype=float), np.asarray(denominator, dtype=float)
     if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1] or not len(x) or not len(y):
         raise ValueError(f"curves must be (n_runs, n_points) alike, got {x.shape} and {y.shape}")
 
@@ -242,18 +236,14 @@ def interpolate_on_grid(
     >>> interpolate_on_grid([0, 10, 20], [0.0, 1.0, None], np.array([5.0, 15.0])).tolist()
     [0.5, nan]
     """
-    f = np.asarray(frames, dtype=float)
-    y = np.asarray(values, dtype=float)
+    f, y = np.asarray(frames, dtype=float), np.asarray(values, dtype=float)
     keep = np.isfinite(f) & np.isfinite(y)
-    f, y = f[keep], y[keep]
-    out = np.full(len(grid), np.nan)
-    if len(f) == 0:
-        return out
-    order = np.argsort(f, kind="stable")
-    f, y = f[order], y[order]
+    if not keep.any():
+        return np.full(len(grid), np.nan)
+    order = np.argsort(f[keep], kind="stable")
+    f, y = f[keep][order], y[keep][order]
     last = np.append(f[1:] != f[:-1], True)  # the last of each run of equal frames
     f, y = f[last], y[last]
     if len(f) == 1:
-        out[grid == f[0]] = y[0]
-        return out
+        return np.where(grid == f[0], y[0], np.nan)
     return np.interp(grid, f, y, left=np.nan, right=np.nan)

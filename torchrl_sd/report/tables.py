@@ -1,4 +1,5 @@
-"""The report's tables: DataFrames written as CSV, and as Markdown through one spec."""
+"""The report's tables: DataFrames written as CSV, and as Markdown through one spec; the number
+formats of every report file."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from torchrl_sd.report import stats
@@ -17,6 +19,7 @@ from torchrl_sd.run_schema import FINAL_WINDOW
 
 #: A table spec: Markdown header -> the text of a row's cell.
 Spec = dict[str, Callable[[dict[str, Any]], str]]
+g3 = "{:.3g}".format
 
 
 def method_note(reps: int, seed: int) -> str:
@@ -46,22 +49,39 @@ def format_number(value: float | None, like: float | None = None) -> str:
     return f"{value:.{decimals}f}"
 
 
-def mean_interval_text(
-    mean: float | None, low: float | None, high: float | None, bold: bool = False
-) -> str:
-    """``mean [low, high]`` at the mean's precision (docs/reports.md, "Files written")."""
-    text = format_number(mean)
-    if mean is not None and bold:
-        text = f"**{text}**"
-    if mean is not None and low is not None and high is not None:
-        text += f" [{format_number(low, like=mean)}, {format_number(high, like=mean)}]"
-    return text
+def thousands(value: float, digits: int) -> str:
+    return f"{value:,.{digits}f}"
 
 
-def estimate_interval_text(row: dict[str, Any]) -> str:
-    """An aggregate row's ``estimate [ci_low, ci_high]``, 3 decimals."""
-    e, lo, hi = (f"{row[k]:.3f}" for k in ("estimate", "ci_low", "ci_high"))
-    return f"{e} [{lo}, {hi}]"
+def interval_text(text: Callable[[float], str], estimate: float, low: float, high: float) -> str:
+    """``estimate [low, high]``, each as ``text`` writes it."""
+    return f"{text(estimate)} [{text(low)}, {text(high)}]"
+
+
+def over_runs_text(values: list[float], text: Callable[[float], str], reps: int, seed: int) -> str:
+    """The mean of the runs' ``values``; with 2 to 4 runs their range, from 5 on its interval."""
+    if not values:
+        return ""
+    mean = float(np.mean(values))
+    if len(values) == 1:
+        return text(mean)
+    if len(values) < 5:
+        return f"{text(mean)} (range {text(min(values))}–{text(max(values))})"
+    return interval_text(text, mean, *stats.mean_interval(values, reps, seed))
+
+
+def kept_text(kept: float) -> str:
+    """A kept fraction as docs/reports.md, "Page tables", writes it.
+
+    >>> kept_text(1.0), kept_text(1 - 9.34e-6), kept_text(0.76401)
+    ('1', '1 − 9.3e-6', '0.7640')
+    """
+    if kept == 1:
+        return "1"
+    if kept > 0.999:
+        mantissa, exponent = f"{1 - kept:.1e}".split("e")
+        return f"1 − {mantissa}e{int(exponent)}"
+    return f"{kept:.4f}"
 
 
 def _csv_value(value: Any) -> str:
@@ -91,10 +111,8 @@ def markdown(table: pd.DataFrame, spec: Spec | None = None) -> str:
     | 1 | x\\|y |
     """
     if spec is not None:
-        table = pd.DataFrame(
-            [[text(row) for text in spec.values()] for row in table.to_dict("records")],
-            columns=list(spec),
-        )
+        rows = [[text(row) for text in spec.values()] for row in table.to_dict("records")]
+        table = pd.DataFrame(rows, columns=list(spec))
 
     def line(cells: Sequence[Any]) -> str:  # one line per row
         return "| " + " | ".join(" ".join(str(c).split()).replace("|", "\\|") for c in cells) + " |"
@@ -129,38 +147,42 @@ def runs_table(runs: list[Run], include_unfinished: bool = False) -> pd.DataFram
     rows = []
     for run in runs:
         record = run.record or {}
-        git = record.get("git") or {}
-        commit = git.get("commit")
+        commit, dirty = (
+            (record.get("git") or {}).get("commit"),
+            (record.get("git") or {}).get("dirty"),
+        )
         rows.append(
-            {
-                "path": str(run.path),
-                "env": run.env,
-                "algo": run.label,
-                "seed": run.seed,
-                "status": run.status,
-                "counted": run.counted(include_unfinished),
-                "frames": run.final_frames,
-                "final_return": run.final_return,
-                "final_eval_return": run.final_eval_return,
-                "reason": run.reason_not_counted(include_unfinished),
-                "wall_time": run.summary.get("wall_time"),
-                "machine": (record.get("machine") or {}).get("cpu") if run.record else None,
-                "commit": commit + "+changes" if commit and git.get("dirty") else commit,
-            }
+            {"path": str(run.path), "env": run.env, "algo": run.label, "seed": run.seed}
+            | {"status": run.status, "counted": run.counted(include_unfinished)}
+            | {"frames": run.final_frames, "final_return": run.final_return}
+            | {"final_eval_return": run.final_eval_return}
+            | {"reason": run.reason_not_counted(include_unfinished)}
+            | {"wall_time": run.summary.get("wall_time")}
+            | {"machine": (record.get("machine") or {}).get("cpu") if run.record else None}
+            | {"commit": commit + "+changes" if commit and dirty else commit}
         )
     return frame(rows, RUNS_COLUMNS)
 
 
 def _cell_text(cell: Cell | None, evaluation: bool) -> str:
+    """A cell of results.md: ``mean [low, high]`` at the mean's precision, and its n."""
     if cell is None:
         return ""
+    mean, low, high = (
+        (cell.eval_mean, cell.eval_ci_low, cell.eval_ci_high)
+        if evaluation
+        else (cell.mean, cell.ci_low, cell.ci_high)
+    )
+    text = format_number(mean)
+    if mean is not None and cell.best_in_group and not evaluation:
+        text = f"**{text}**"
+    if mean is not None and low is not None and high is not None:
+        text += f" [{format_number(low, like=mean)}, {format_number(high, like=mean)}]"
     if evaluation:
-        text = mean_interval_text(cell.eval_mean, cell.eval_ci_low, cell.eval_ci_high)
         return f"{text} (n={cell.n_eval})"
     flags = [f"n={len(cell.counted)}"]
     flags += [f"{cell.n_failed} failed"] * bool(cell.n_failed)
     flags += [f"{cell.n_unfinished} unfinished"] * bool(cell.n_unfinished)
-    text = mean_interval_text(cell.mean, cell.ci_low, cell.ci_high, bold=cell.best_in_group)
     return f"{text} ({', '.join(flags)})"
 
 
@@ -168,8 +190,7 @@ def _family_tables(cells: Cells, heading: str, evaluation: bool = False) -> list
     """Per family, a heading and its table: environments as rows, labels as columns."""
     lines = []
     for family in cells.families():
-        labels = cells.labels_in(family)
-        envs = cells.envs_in(family)
+        labels, envs = cells.labels_in(family), cells.envs_in(family)
         if evaluation:
             envs = [e for e in envs if any((c := cells.get(e, la)) and c.n_eval for la in labels)]
         table = pd.DataFrame(
@@ -179,6 +200,17 @@ def _family_tables(cells: Cells, heading: str, evaluation: bool = False) -> list
         if envs:
             lines += ["", f"{heading} {FAMILY_TITLES.get(family, family)}", "", markdown(table)]
     return lines
+
+
+#: The table of results.md's runs left out, from :func:`runs_table`'s rows.
+LEFT_OUT_TABLE: Spec = {
+    "run": lambda r: r["path"],
+    "env": lambda r: r["env"] or "?",
+    "algo": lambda r: r["algo"] or "?",
+    "seed": lambda r: "?" if r["seed"] is None else str(r["seed"]),
+    "status": lambda r: r["status"],
+    "reason": lambda r: r["reason"] or "",
+}
 
 
 def render_results(cells: Cells, runs: list[Run]) -> str:
@@ -205,54 +237,15 @@ def render_results(cells: Cells, runs: list[Run]) -> str:
         *_family_tables(cells, "##"),
     ]
     if any(c.n_eval for c in cells.cells.values()):
-        lines += ["", "## Final evaluation return"]
-        lines += _family_tables(cells, "###", evaluation=True)
-    left_out = runs_table(
-        [r for r in runs if not r.counted(cells.include_unfinished)], cells.include_unfinished
-    )
-    if len(left_out):
-        spec = {
-            "run": lambda r: r["path"],
-            "env": lambda r: r["env"] or "?",
-            "algo": lambda r: r["algo"] or "?",
-            "seed": lambda r: "?" if r["seed"] is None else str(r["seed"]),
-            "status": lambda r: r["status"],
-            "reason": lambda r: r["reason"] or "",
-        }
-        lines += ["", "## Runs not counted", "", markdown(left_out, spec)]
+        lines += ["", "## Final evaluation return", *_family_tables(cells, "###", evaluation=True)]
+    left_out = [r for r in runs if not r.counted(cells.include_unfinished)]
+    if left_out:
+        table = runs_table(left_out, cells.include_unfinished)
+        lines += ["", "## Runs not counted", "", markdown(table, LEFT_OUT_TABLE)]
     notes = cells.notes + [f"{r.path}: {w}" for r in runs for w in r.warnings]
     if notes:
         lines += ["", "## Notes", ""] + [f"- {note}" for note in notes]
     return "\n".join(lines) + "\n"
-
-
-def thousands(value: float, digits: int) -> str:
-    return f"{value:,.{digits}f}"
-
-
-def kept_text(kept: float) -> str:
-    """A kept fraction as docs/reports.md, "Page tables", writes it.
-
-    >>> kept_text(1.0), kept_text(1 - 9.34e-6), kept_text(0.76401)
-    ('1', '1 − 9.3e-6', '0.7640')
-    """
-    if kept == 1:
-        return "1"
-    if kept > 0.999:
-        mantissa, exponent = f"{1 - kept:.1e}".split("e")
-        return f"1 − {mantissa}e{int(exponent)}"
-    return f"{kept:.4f}"
-
-
-def _final_return_text(cell: Cell, digits: int) -> str:
-    finals = [run.final_return for run in cell.counted]
-    mean = thousands(cell.mean, digits)
-    if len(finals) == 1:
-        return mean
-    if len(finals) < 5:
-        low, high = (thousands(f(finals), digits) for f in (min, max))
-        return f"{mean} (range {low}–{high})"
-    return f"{mean} [{thousands(cell.ci_low, digits)}, {thousands(cell.ci_high, digits)}]"
 
 
 def _diagnostic(*names: str, text: Callable[[float], str]) -> Callable[[dict[str, Any]], str]:
@@ -265,11 +258,16 @@ def _diagnostic(*names: str, text: Callable[[float], str]) -> Callable[[dict[str
     return cell
 
 
+def _final_returns(row: dict[str, Any]) -> str:
+    finals, cells = [run.final_return for run in row["cell"].counted], row["cells"]
+    return over_runs_text(finals, lambda v: thousands(v, row["digits"]), cells.reps, cells.seed)
+
+
 #: The columns of a page table: name -> the text of a row (its cell, diagnostics and digits).
 PAGE_COLUMNS: Spec = {
     "task": lambda r: r["cell"].env,
     "n": lambda r: str(len(r["cell"].counted)),
-    "final return": lambda r: _final_return_text(r["cell"], r["digits"]),
+    "final return": _final_returns,
     "seeds' final returns": lambda r: "; ".join(
         thousands(run.final_return, 0)
         for run in sorted(r["cell"].counted, key=lambda x: x.seed or 0)
@@ -295,13 +293,9 @@ def _probability_text(cells: Cells, cell: Cell, versus: dict[str, Any]) -> str:
     if other is None or not other.counted or not cell.counted:
         return "—"
     finals = cells.finals_by_task([cell.env])
-    estimate, low, high, _ = stats.probability_of_improvement(
-        {cell.env: finals[cell.label][cell.env]},
-        {cell.env: finals[baseline][cell.env]},
-        cells.reps,
-        cells.seed,
-    )
-    return f"{estimate:.2f} [{low:.2f}, {high:.2f}]"
+    x, y = ({cell.env: finals[label][cell.env]} for label in (cell.label, baseline))
+    estimate, low, high, _ = stats.probability_of_improvement(x, y, cells.reps, cells.seed)
+    return interval_text("{:.2f}".format, estimate, low, high)
 
 
 def check_page_tables(declarations: Any) -> None:
@@ -334,8 +328,8 @@ def page_table(cells: Cells, diagnostic: pd.DataFrame, table: dict[str, Any]) ->
         raise ValueError(f"page table {table['name']!r}: no run labelled {', '.join(missing)}")
     by_cell = {(row["env"], row["algo"]): row for row in diagnostic.to_dict("records")}
     rows = [
-        {"cell": c, "algorithm": name, "diagnostics": by_cell.get((c.env, c.label), {})}
-        | {"digits": table.get("digits", 0)}
+        {"cell": c, "cells": cells, "algorithm": name, "digits": table.get("digits", 0)}
+        | {"diagnostics": by_cell.get((c.env, c.label), {})}
         for env in cells.envs
         for name, label in table["rows"].items()
         if (c := cells.get(env, label)) and c.counted

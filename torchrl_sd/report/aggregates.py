@@ -8,8 +8,7 @@ from typing import Any
 import pandas as pd
 
 from torchrl_sd.report import stats
-from torchrl_sd.report.cells import Cells
-from torchrl_sd.report.reference import atari_reference_scores, env_key
+from torchrl_sd.report.cells import Cells, atari_reference_scores, env_key
 from torchrl_sd.report.tables import frame, interval_text, markdown, method_note
 
 AGGREGATE_COLUMNS: tuple[str, ...] = tuple(

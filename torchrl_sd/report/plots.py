@@ -48,14 +48,8 @@ def _figure(width: float, height: float) -> Any:
 
 def _space(fig: Any, nrows: int, title: bool = True) -> None:
     width, height = fig.get_size_inches()
-    fig.subplots_adjust(
-        left=0.8 / width,
-        right=1 - 0.15 / width,
-        bottom=0.5 / height,
-        top=1 - (0.6 if title else 0.35) / height,
-        wspace=0.3,
-        hspace=0.5 if nrows > 1 else 0.2,
-    )
+    top, hspace = 1 - (0.6 if title else 0.35) / height, 0.5 if nrows > 1 else 0.2
+    fig.subplots_adjust(0.8 / width, 0.5 / height, 1 - 0.15 / width, top, 0.3, hspace)
 
 
 def _colors(labels: list[str]) -> dict[str, Any]:
@@ -107,8 +101,7 @@ def _draw(ax: Any, grid: np.ndarray, band: tuple, color: Any, label: str | None,
 
 def _mean_band(cells: Cells, curves: np.ndarray) -> tuple:
     if curves.size == 0:
-        empty = np.full(curves.shape[1:], np.nan)
-        return empty, empty, empty
+        return (np.full(curves.shape[1:], np.nan),) * 3
     return stats.bootstrap_mean_interval(curves, min(cells.reps, BAND_REPS), cells.seed)
 
 
@@ -135,13 +128,9 @@ def _frames_axis(ax: Any) -> None:
     ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: frames_label(value)))
 
 
-def _env_labels(cells: Cells, env: str) -> list[str]:
-    return [cell.label for cell in cells.in_order([env]) if cell.counted]
-
-
 def plot_returns(cells: Cells, env: str, path: Path) -> bool:
     """Training return (and evaluation return, if logged) vs frames, per algorithm."""
-    labels = _env_labels(cells, env)
+    labels = [cell.label for cell in cells.in_order([env]) if cell.counted]
     grids = {column: frame_grid(cells, env, column) for column in ("train_return", "eval_return")}
     columns = [column for column, grid in grids.items() if grid.size]
     if not labels or "train_return" not in columns:
@@ -182,7 +171,7 @@ def _variance_ratio_lines(cells: Cells, env: str, labels: list[str]) -> list[tup
 
 def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
     """The diagnostics over frames, one panel each with data, and the variance ratio."""
-    labels = _env_labels(cells, env)
+    labels = [cell.label for cell in cells.in_order([env]) if cell.counted]
     colors = _colors(cells.labels)
     panels = []
     for title, columns, transform, scale, ylabel in DIAGNOSTICS:

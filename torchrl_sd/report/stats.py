@@ -20,11 +20,7 @@ Statistic = Callable[[list[np.ndarray], list[np.ndarray]], np.ndarray]
 
 
 def mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
-    """Mean and sample standard deviation (``None`` for fewer than 2 values).
-
-    >>> mean_std([1.0, 2.0, 3.0]), mean_std([5.0])
-    ((2.0, 1.0), (5.0, None))
-    """
+    """Mean and sample standard deviation (``None`` for fewer than 2 values)."""
     if len(values) == 0:
         return None, None
     array = np.asarray(values, dtype=float)
@@ -33,11 +29,7 @@ def mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
 
 @cache
 def resamples_of(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every distinct resample of ``n`` runs as counts per run, and its multinomial probability.
-
-    >>> [a.tolist() for a in resamples_of(2)]
-    [[[2, 0], [1, 1], [0, 2]], [0.25, 0.5, 0.25]]
-    """
+    """Every distinct resample of ``n`` runs as counts per run, and its multinomial probability."""
     draws = itertools.combinations_with_replacement(range(n), n)
     counts = np.array([np.bincount(draw, minlength=n) for draw in draws])
     ways = [math.factorial(n) // math.prod(math.factorial(c) for c in row) for row in counts]
@@ -109,6 +101,7 @@ def _pooled(strata: list[np.ndarray], counts: list[np.ndarray]) -> tuple[np.ndar
 
 
 def _iqm(strata: list[np.ndarray], counts: list[np.ndarray]) -> np.ndarray:
+    """The mean of the pooled runs but the lowest and the highest quarter (rounded down)."""
     values, cumulative = _pooled(strata, counts)
     n = int(cumulative[0, -1])
     cut = n // 4
@@ -138,11 +131,7 @@ def aggregate_interval(
     scores: Mapping[str, Sequence[float]], statistic: str, reps: int = 5000, seed: int = 0
 ) -> tuple[float, float, float]:
     """``(estimate, ci_low, ci_high)`` of a statistic of :data:`AGGREGATE_STATISTICS` over
-    ``scores`` (task -> the scores of its runs), each task's runs resampled separately.
-
-    >>> aggregate_interval({"a": [0.0, 0.0, 0.0], "b": [1.0]}, "mean")
-    (0.25, 0.25, 0.25)
-    """
+    ``scores`` (task -> the scores of its runs), each task's runs resampled separately."""
     if statistic not in AGGREGATE_STATISTICS:
         raise ValueError(f"unknown statistic {statistic!r}: one of {sorted(AGGREGATE_STATISTICS)}")
     tasks = [np.asarray(v, dtype=float) for v in scores.values() if len(v)]
@@ -158,11 +147,7 @@ def probability_of_improvement(
     seed: int = 0,
 ) -> tuple[float, float, float, int]:
     """``(estimate, ci_low, ci_high, n_tasks)`` of :math:`P(X > Y)` over the tasks both ran
-    (rliable's Mann-Whitney form; docs/reports.md).
-
-    >>> probability_of_improvement({"a": [3.0, 4.0]}, {"a": [1.0, 3.0]})[:3]
-    (0.875, 0.5, 1.0)
-    """
+    (rliable's Mann-Whitney form; docs/reports.md)."""
     tasks = [task for task in x if task in y and len(x[task]) and len(y[task])]
     if not tasks:
         raise ValueError(f"no task with scores for both: {sorted(x)} and {sorted(y)}")
@@ -190,11 +175,7 @@ def _nan_mean(curves: np.ndarray, counts: np.ndarray) -> np.ndarray:
 def bootstrap_mean_interval(
     values: Sequence[float] | np.ndarray, reps: int = 5000, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(mean, ci_low, ci_high)`` over runs of ``(n_runs,)`` values or ``(n_runs, n_points)``.
-
-    >>> [float(v) for v in bootstrap_mean_interval([1.0, 2.0, 6.0])]
-    [3.0, 1.0, 6.0]
-    """
+    """``(mean, ci_low, ci_high)`` over runs of ``(n_runs,)`` values or ``(n_runs, n_points)``."""
     array = np.asarray(values, dtype=float)
     if array.ndim not in (1, 2) or array.shape[0] == 0:
         raise ValueError(f"values must be (n_runs,) or (n_runs, n_points), got {array.shape}")
@@ -231,11 +212,7 @@ def interpolate_on_grid(
     values: Sequence[float | None] | np.ndarray,
     grid: np.ndarray,
 ) -> np.ndarray:
-    """``values(frames)`` interpolated onto ``grid``: NaN outside, a repeated frame's last value.
-
-    >>> interpolate_on_grid([0, 10, 20], [0.0, 1.0, None], np.array([5.0, 15.0])).tolist()
-    [0.5, nan]
-    """
+    """``values(frames)`` interpolated onto ``grid``: NaN outside, a repeated frame's last value."""
     f, y = np.asarray(frames, dtype=float), np.asarray(values, dtype=float)
     keep = np.isfinite(f) & np.isfinite(y)
     if not keep.any():

@@ -79,7 +79,7 @@ def test_report_imports_without_torch():
     out = run_python(
         "import sys\n"
         "import torchrl_sd.report\n"
-        "from torchrl_sd.report import aggregates, cells, cli, diagnostics, plots\n"
+        "from torchrl_sd.report import cells, cli, plots\n"
         "from torchrl_sd.report import runs, stats, tables\n"
         "print('torch' in sys.modules, 'tensordict' in sys.modules)\n"
     )

@@ -14,7 +14,7 @@ from typing import Any
 
 import pandas as pd
 
-from torchrl_sd.report import aggregates, diagnostics, tables
+from torchrl_sd.report import tables
 from torchrl_sd.report.cells import build_cells
 from torchrl_sd.report.runs import RECORD_SUFFIX, archive, find_run_dirs, load_runs
 
@@ -79,21 +79,21 @@ def write_report(dirs: Sequence[str | Path], out: Path, **options: Any) -> dict[
     tables.check_page_tables(a.page_tables)
     runs = load_runs(list(a.dirs), tuple(a.group_by))
     cells = build_cells(runs, a.include_unfinished, reps=a.reps, seed=a.seed)
-    diagnostic = diagnostics.diagnostics_table(cells)
+    diagnostic = tables.diagnostics_table(cells)
     page = {  # before anything is written: a table naming no run is an error
         f"tables/{table['name']}.md": tables.page_table(cells, diagnostic, table)
         for table in a.page_tables
     }
-    over_training = diagnostics.dropout_over_training_table(cells)
-    aggregate, notes = aggregates.aggregate_table(cells, a.reps, a.seed, a.versus)
+    over_training = tables.dropout_over_training_table(cells)
+    aggregate, notes = tables.aggregate_table(cells, a.reps, a.seed, a.versus)
     files: dict[str, str | pd.DataFrame] = {
         ARGUMENTS_FILE: a.to_json(),
         "results.md": tables.render_results(cells, runs),
-        "diagnostics.md": diagnostics.render_diagnostics(diagnostic, a.reps, a.seed),
-        "dropout_over_training.md": diagnostics.render_dropout_over_training(
+        "diagnostics.md": tables.render_diagnostics(diagnostic, a.reps, a.seed),
+        "dropout_over_training.md": tables.render_dropout_over_training(
             over_training, a.reps, a.seed
         ),
-        "aggregates.md": aggregates.render_aggregates(aggregate, notes, a.reps, a.seed),
+        "aggregates.md": tables.render_aggregates(aggregate, notes, a.reps, a.seed),
         **page,
         "results.csv": tables.results_table(cells),
         "runs.csv": tables.runs_table(runs, a.include_unfinished),

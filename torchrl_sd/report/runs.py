@@ -118,7 +118,9 @@ def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int
                 "files": files,
                 "machine": summary.get("machine") or machine_description(),
                 "git": summary.get("code") or git_commit(run_dir),
-                "archived_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                "archived_at": datetime.datetime.now(datetime.timezone.utc).isoformat(
+                    timespec="seconds"
+                ),
             }
             data = json.dumps(record, sort_keys=True).encode()
             data = gzip.compress(data, compresslevel=9, mtime=0)

@@ -1,13 +1,17 @@
 """The package's two parts stay apart: the library imports no application code or extra."""
 
 import ast
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import torchrl_sd
 
 PACKAGE = Path(torchrl_sd.__file__).parent
+REPO = Path(__file__).resolve().parents[1]
 APPLICATION = ("training", "report")
 # what only the extras install: the library must not import any of them
 EXTRAS = ("gymnasium", "mujoco", "dm_control", "hydra", "omegaconf", "wandb", "tqdm")
@@ -84,3 +88,23 @@ def test_report_imports_without_torch():
         "print('torch' in sys.modules, 'tensordict' in sys.modules)\n"
     )
     assert out.split() == ["False", "False"]
+
+
+def test_train_summary_uses_the_shared_definitions():
+    """recipes/train.py's summary.json and the report: one definition of the final returns."""
+    tree = ast.parse((REPO / "recipes" / "train.py").read_text())
+    [function] = [n for n in ast.walk(tree) if getattr(n, "name", "") == "final_summary"]
+    calls = [n.func for n in ast.walk(function) if isinstance(n, ast.Call)]
+    assert {"final_return", "final_eval_return"} <= {getattr(f, "id", "") for f in calls}
+    assert not any(isinstance(node, ast.Slice) for node in ast.walk(function))  # no own window
+
+
+def test_git_keeps_records_under_docs_results():
+    """A record written where the docs say (docs/results/<sweep>/runs/) is not ignored by git."""
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    for path in ("docs/results/main1m/runs/algo=ppo,seed=0.run.json.gz", "docs/results/x/runs/r"):
+        check = subprocess.run(
+            ["git", "check-ignore", "--no-index", "-v", path], cwd=REPO, capture_output=True
+        )
+        assert check.returncode == 1, f"git ignores {path}: {check.stdout.strip()}"

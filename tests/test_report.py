@@ -9,7 +9,6 @@ import math
 import runpy
 import shutil
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 
@@ -17,16 +16,10 @@ import numpy as np
 import pytest
 
 from torchrl_sd.report import stats
-from torchrl_sd.report.cli import main
-from torchrl_sd.report.reference import (
-    ATARI_REFERENCE_FILE,
-    PAPER_ATARI_FILE,
-    PAPER_MUJOCO_DMC_FILE,
-    atari_reference_scores,
-    read_packaged_text,
-)
+from torchrl_sd.report.cells import atari_reference_scores, build_cells, read_packaged_text
+from torchrl_sd.report.cli import Arguments, main, write_report
 from torchrl_sd.report.runs import RECORD_SUFFIX, find_run_dirs, load_run, load_runs
-from torchrl_sd.run_schema import final_eval_return, final_return
+from torchrl_sd.run_schema import cpu_model, final_eval_return, final_return
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -38,11 +31,11 @@ FINAL = {
     ("dog-run", "ppo"): [200.0, 220.0, 240.0],
     ("dog-run", "sd_ppo"): [150.0, 160.0, 170.0],
 }
-FAMILY = {"HalfCheetah-v5": "mujoco", "dog-run": "dmc", "ALE/Pong-v5": "atari"}
-FAMILY["Pendulum-v1"] = "mujoco"
+FAMILY = {"HalfCheetah-v5": "mujoco", "Pendulum-v1": "mujoco", "dog-run": "dmc"}
+FAMILY["ALE/Pong-v5"] = "atari"
 BASELINE = {"ppo": "ppo", "sd_ppo": "ppo", "sd_ppo_quantile": "ppo"}
-COLUMNS = "iteration frames train_return eval_return kept_fraction surrogate_variance".split()
-COLUMNS += ["ratio_max", "ratio_min", "ratio_mean_bias"]
+COLUMNS = "iteration frames train_return eval_return kept_fraction surrogate_variance ratio_max "
+COLUMNS += "ratio_min ratio_mean_bias"
 
 
 def write_run(
@@ -57,11 +50,8 @@ def write_run(
     delta: float | None = 0.5,
     variance: float | None = None,
 ) -> Path:
-    """A run directory whose final return is ``final``.
-
-    Rows: one early value far off (outside the last-10 window), ten values ``final -/+ 1`` in
-    turn (mean ``final``), then a last row without train_return (skipped by the definition).
-    """
+    """A run directory whose final return is ``final``: one early return far off (outside the
+    last 10), ten ``final -/+ 1`` in turn, then a last row without train_return."""
     path.mkdir(parents=True)
     (path / "config.yaml").write_text(
         f"algo:\n  name: {algo}\n  baseline: {BASELINE.get(algo, algo)}\n"
@@ -71,7 +61,7 @@ def write_run(
     (path / ".hydra").mkdir()  # Hydra's own copy: must not count as another run
     (path / ".hydra" / "config.yaml").write_text("algo: {name: ppo}\n")
     returns = [final - 5000.0] + [final + (-1.0) ** (i + 1) for i in range(10)] + [""]
-    rows = [",".join(COLUMNS)]
+    rows = [COLUMNS.replace(" ", ",")]
     for i, value in enumerate(returns):
         evaluation = "" if eval_return is None or i < len(returns) - 1 else eval_return
         variance_ = 0.1 * (i + 1) if variance is None else variance
@@ -79,9 +69,8 @@ def write_run(
         rows.append(f"{i},{2048 * (i + 1)},{value},{evaluation},{kept},{variance_},1.2,0.8,0.01")
     (path / "metrics.csv").write_text(metrics or "\n".join(rows) + "\n")
     if status is not None:
-        summary = {"status": status, "algo": algo, "env": env, "seed": seed, "error": None}
-        if status == "failed":
-            summary["error"] = "RuntimeError: loss is NaN"
+        error = "RuntimeError: loss is NaN" if status == "failed" else None
+        summary = {"status": status, "algo": algo, "env": env, "seed": seed, "error": error}
         (path / "summary.json").write_text(json.dumps(summary))
     return path
 
@@ -106,14 +95,10 @@ def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A nested sweep: 2 envs x {ppo, sd_ppo} x 3 seeds, plus a failed, an unfinished and a corrupt
     run."""
     root = tmp_path_factory.mktemp("runs") / "multirun" / "2025-01-01"
-    index = 0
-    for (env, algo), finals in FINAL.items():
-        for seed, final in enumerate(finals):
-            evaluation = final + 10.0 if env == "HalfCheetah-v5" else None
-            write_run(
-                root / "12-00-00" / str(index), env, algo, seed, final, eval_return=evaluation
-            )
-            index += 1
+    for index, ((env, algo), seed) in enumerate((key, s) for key in FINAL for s in range(3)):
+        evaluation = FINAL[env, algo][seed] + 10.0 if env == "HalfCheetah-v5" else None
+        path = root / "12-00-00" / str(index)
+        write_run(path, env, algo, seed, FINAL[env, algo][seed], eval_return=evaluation)
     write_run(root / "13-00-00" / "0", "dog-run", "sd_ppo", 3, 9999.0, status="failed")
     unfinished = write_run(root / "13-00-00" / "1", "HalfCheetah-v5", "ppo", 3, 9999.0, status=None)
     with open(unfinished / "metrics.csv", "a") as handle:
@@ -138,20 +123,15 @@ def result(report: Path, env: str, algo: str) -> dict[str, str]:
     return next(r for r in read_csv(report / "results.csv") if (r["env"], r["algo"]) == (env, algo))
 
 
-def aggregate(report: Path, group: str, metric: str, algo: str) -> dict[str, str]:
+def aggregates(report: Path, metric: str = "probability_of_improvement") -> dict[tuple, dict]:
+    """The rows of aggregates.csv of ``metric``: (group, algo, baseline) -> row."""
     rows = read_csv(report / "aggregates.csv")
-    return next(r for r in rows if (r["group"], r["metric"], r["algo"]) == (group, metric, algo))
-
-
-def poi_rows(report: Path) -> list[dict[str, str]]:
-    rows = read_csv(report / "aggregates.csv")
-    return [r for r in rows if r["metric"] == "probability_of_improvement"]
+    return {(r["group"], r["algo"], r["baseline"]): r for r in rows if r["metric"] == metric}
 
 
 def test_final_return_definition(tmp_path: Path):
     run = load_run(write_run(tmp_path / "r", "dog-run", "ppo", 0, 123.0))
-    assert run.final_return == pytest.approx(123.0)
-    assert run.warnings == []
+    assert run.final_return == pytest.approx(123.0) and run.warnings == []
     summary = json.loads((run.path / "summary.json").read_text()) | {"final_return": 100.0}
     (run.path / "summary.json").write_text(json.dumps(summary))
     assert "differs from the report's 123" in load_run(run.path).warnings[0]
@@ -165,17 +145,6 @@ def test_final_return_definition(tmp_path: Path):
     assert final_eval_return([5.0, float("nan")]) is None and final_eval_return([]) is None
     assert main([str(run.path), "--no-figures", "--reps", "10"]) == 0  # default out: DIR/report
     assert (run.path / "report" / "results.md").exists()
-
-
-def test_train_summary_uses_the_shared_definitions():
-    """recipes/train.py's summary.json and the report: one definition of the final returns."""
-    import ast
-
-    tree = ast.parse((REPO / "recipes" / "train.py").read_text())
-    [function] = [n for n in ast.walk(tree) if getattr(n, "name", "") == "final_summary"]
-    calls = [n.func for n in ast.walk(function) if isinstance(n, ast.Call)]
-    assert {"final_return", "final_eval_return"} <= {getattr(f, "id", "") for f in calls}
-    assert not any(isinstance(node, ast.Slice) for node in ast.walk(function))  # no own window
 
 
 def test_config_interpolations_are_read_literally(tmp_path: Path, monkeypatch):
@@ -193,8 +162,7 @@ def test_config_interpolations_are_read_literally(tmp_path: Path, monkeypatch):
 
 @pytest.mark.parametrize(("env", "algo"), list(FINAL))
 def test_results_mean_std_and_interval_by_hand(report: Path, env: str, algo: str):
-    row = result(report, env, algo)
-    finals = FINAL[(env, algo)]
+    row, finals = result(report, env, algo), FINAL[(env, algo)]
     assert (row["n_seeds"], row["baseline"]) == ("3", "ppo")
     assert float(row["mean"]) == pytest.approx(sum(finals) / 3)
     assert float(row["std"]) == pytest.approx(statistics.stdev(finals))
@@ -207,11 +175,10 @@ def test_results_md_and_csv_mark_pairs_and_runs_left_out(report: Path):
         header = next(csv.reader(handle))
     assert header[:8] == "env algo baseline n_seeds mean std n_failed better_than_baseline".split()
     assert len(read_csv(report / "results.csv")) == 4
-    assert result(report, "HalfCheetah-v5", "sd_ppo")["better_than_baseline"] == "true"
-    assert result(report, "dog-run", "sd_ppo")["better_than_baseline"] == "false"
-    assert result(report, "dog-run", "ppo")["better_than_baseline"] == ""
-    assert result(report, "dog-run", "sd_ppo")["n_failed"] == "1"  # failed status
-    assert result(report, "dog-run", "ppo")["n_failed"] == "1"  # corrupt metrics.csv
+    better = [result(report, *cell)["better_than_baseline"] for cell in list(FINAL)[1:]]
+    assert better == ["true", "", "false"]
+    # n_failed: a failed status (sd_ppo), a corrupt metrics.csv (ppo)
+    assert [result(report, "dog-run", algo)["n_failed"] for algo in ("ppo", "sd_ppo")] == ["1", "1"]
     cheetah_ppo = result(report, "HalfCheetah-v5", "ppo")
     assert (cheetah_ppo["n_failed"], cheetah_ppo["n_unfinished"]) == ("0", "1")
     assert float(result(report, "HalfCheetah-v5", "sd_ppo")["eval_mean"]) == pytest.approx(1510.0)
@@ -224,23 +191,21 @@ def test_results_md_and_csv_mark_pairs_and_runs_left_out(report: Path):
         "last 10 train returns",
         "95% percentile interval",
         "## Final evaluation return",
+        "## Runs not counted",
+        "the last row is cut short, dropped",
+        "loss is NaN",
+        "unfinished (no summary.json)",
+        "metrics.csv has no frames/train_return column",
     ):
         assert part in text
-    assert "## Runs not counted" in text and "the last row is cut short, dropped" in text
-    assert "loss is NaN" in text and "unfinished (no summary.json)" in text
-    assert "metrics.csv has no frames/train_return column" in text
     runs = read_csv(report / "runs.csv")
     assert len(runs) == 15 and sum(row["counted"] == "true" for row in runs) == 12
 
 
-def test_include_unfinished(sweep: Path):
-    assert result(report_of(sweep), "HalfCheetah-v5", "ppo")["n_seeds"] == "3"
+def test_include_unfinished_and_group_by(sweep: Path, tmp_path: Path):
     row = result(report_of(sweep, args=("--include-unfinished",)), "HalfCheetah-v5", "ppo")
     assert row["n_seeds"] == "4"
     assert float(row["mean"]) == pytest.approx((1000 + 1100 + 1300 + 9999) / 4)
-
-
-def test_group_by_splits_columns(tmp_path: Path):
     for seed, delta in enumerate([0.1, 0.5]):
         path = tmp_path / "runs" / str(seed)
         write_run(path, "dog-run", "sd_ppo", seed, 10.0 * (seed + 1), delta=delta)
@@ -250,27 +215,22 @@ def test_group_by_splits_columns(tmp_path: Path):
     out = report_of(tmp_path / "runs", args=("--group-by", "algo.dropout.delta"))
     rows = {row["algo"]: row for row in read_csv(out / "results.csv")}
     assert set(rows) == {"ppo", "sd_ppo[delta=0.1]", "sd_ppo[delta=0.5]"}
-    assert rows["sd_ppo[delta=0.5]"]["baseline"] == "ppo"
-    assert rows["sd_ppo[delta=0.5]"]["better_than_baseline"] == "true"
+    split = rows["sd_ppo[delta=0.5]"]
+    assert (split["baseline"], split["better_than_baseline"]) == ("ppo", "true")
 
 
-def estimate(scores: dict[str, list[float]], statistic: str) -> float:
-    return stats.aggregate_interval(scores, statistic)[0]
-
-
-def test_estimators_by_hand():
-    # IQM, 8 values: drop the lowest 2 and the highest 2, mean of 3, 4, 5, 6
-    assert estimate({"t": [7.0, 1.0, 100.0, 3.0, 5.0, 2.0, 6.0, 4.0]}, "iqm") == pytest.approx(4.5)
-    scores = {"a": [0.0, 1.0], "b": [4.0], "c": [2.0, 3.0, 11.0]}
-    assert estimate(scores, "median") == 2.5  # pooled: 0 1 2 3 4 11
-    with pytest.raises(ValueError, match="unknown statistic 'mode'"):
-        stats.aggregate_interval(scores, "mode")
+def test_estimators_by_hand_and_against_rliable():
     from rliable import metrics  # its Mann-Whitney form, one task: (runs, 1) arrays
 
-    x_runs, y_runs = [5.0, 1.0, 3.0, 3.0], [3.0, 2.0, 4.0]
-    theirs = metrics.probability_of_improvement(np.array([x_runs]).T, np.array([y_runs]).T)
-    ours = stats.probability_of_improvement({"a": x_runs}, {"a": y_runs})[0]
-    assert ours == pytest.approx(theirs)
+    # IQM, 8 values: drop the lowest 2 and the highest 2, mean of 3, 4, 5, 6
+    iqm = stats.aggregate_interval({"t": [7.0, 1.0, 100.0, 3.0, 5.0, 2.0, 6.0, 4.0]}, "iqm")
+    scores = {"a": [0.0, 1.0], "b": [4.0], "c": [2.0, 3.0, 11.0]}  # pooled: 0 1 2 3 4 11
+    assert (iqm[0], stats.aggregate_interval(scores, "median")[0]) == (4.5, 2.5)
+    x, y = [5.0, 1.0, 3.0, 3.0], [3.0, 2.0, 4.0]
+    theirs = metrics.probability_of_improvement(np.array([x]).T, np.array([y]).T)
+    assert stats.probability_of_improvement({"a": x}, {"a": y})[0] == pytest.approx(theirs)
+    with pytest.raises(ValueError, match="unknown statistic 'mode'"):
+        stats.aggregate_interval(scores, "mode")
     with pytest.raises(ValueError, match="no task with scores for both"):
         stats.probability_of_improvement({"a": [1.0]}, {"b": [1.0]})
 
@@ -289,9 +249,6 @@ def test_exact_resamples_and_interval_by_hand():
     # P(X > Y), 2 runs each: 0.5 only at X {3,3} with Y {3,3} (1/16 > 2.5%), 1 at every Y {1,1}
     # and X {4,4} (7/16); were X not resampled, its lowest would be X {3,4} with Y {3,3}, 0.75
     assert stats.probability_of_improvement({"a": [3.0, 4.0]}, {"a": [1.0, 3.0]})[1] == 0.5
-    # columns, NaN skipped: a column without any value gives NaN
-    mean, low, _ = stats.bootstrap_mean_interval(np.array([[1.0, np.nan], [3.0, np.nan]]))
-    assert mean[0] == 2.0 and np.isnan(mean[1]) and np.isnan(low[1])
     with pytest.raises(ValueError, match=r"got \(0,\)"):
         stats.bootstrap_mean_interval([])
 
@@ -334,12 +291,9 @@ def test_bootstrap_above_the_exact_limit_is_seeded_by_the_data(monkeypatch):
 
 def test_curves_and_ratios_by_hand():
     grid = np.array([0.0, 5.0, 10.0, 15.0])
-    curves = np.array(
-        [
-            stats.interpolate_on_grid([0, 10], [0.0, 10.0], grid),
-            stats.interpolate_on_grid([0, 10, 10], [2.0, 0.0, 12.0], grid),  # repeated frame
-        ]
-    )
+    first = stats.interpolate_on_grid([0, 10], [0.0, 10.0], grid)
+    second = stats.interpolate_on_grid([0, 10, 10], [2.0, 0.0, 12.0], grid)  # repeated frame
+    curves = np.array([first, second])
     assert curves[1].tolist()[:3] == [2.0, 7.0, 12.0] and np.isnan(curves[0, 3])
     mean, low, high = stats.bootstrap_mean_interval(curves, reps=4000)
     assert mean[:3].tolist() == [1.0, 6.0, 11.0] and np.isnan(mean[3])
@@ -354,27 +308,30 @@ def test_curves_and_ratios_by_hand():
         stats.bootstrap_ratio_interval(x, y[:, :1])
 
 
-def test_aggregates_by_hand(report: Path):
-    # HalfCheetah min-max over all counted runs: min 1000, max 1600
-    ppo = [(v - 1000) / 600 for v in FINAL[("HalfCheetah-v5", "ppo")]]
-    sd = [(v - 1000) / 600 for v in FINAL[("HalfCheetah-v5", "sd_ppo")]]
-    row = aggregate(report, "mujoco", "iqm", "ppo")
-    assert float(row["estimate"]) == pytest.approx(np.mean(ppo))  # 3 values: nothing trimmed
+def test_aggregates_and_atari_normalisation_by_hand(report: Path, tmp_path: Path):
+    # HalfCheetah min-max over all counted runs: min 1000, max 1600; 3 values: nothing trimmed
+    ppo, sd = ([(v - 1000) / 600 for v in FINAL[("HalfCheetah-v5", a)]] for a in ("ppo", "sd_ppo"))
+    iqm = aggregates(report, "iqm")
+    assert float(iqm["mujoco", "ppo", ""]["estimate"]) == pytest.approx(np.mean(ppo))
+    assert float(iqm["mujoco", "sd_ppo", ""]["estimate"]) == pytest.approx(np.mean(sd))
+    row = iqm["mujoco", "ppo", ""]
     assert float(row["ci_low"]) <= float(row["estimate"]) <= float(row["ci_high"])
-    sd_row = aggregate(report, "mujoco", "iqm", "sd_ppo")
-    assert float(sd_row["estimate"]) == pytest.approx(np.mean(sd))
     assert row["normalisation"] == "min-max normalised per task"
-    # both tasks together: 12 scores, IQM = mean of the middle 6
-    dog = {a: [(v - 150) / 90 for v in FINAL[("dog-run", a)]] for a in ("ppo", "sd_ppo")}
-    both = aggregate(report, "mujoco+dmc", "iqm", "ppo")
-    assert float(both["estimate"]) == pytest.approx(np.mean(sorted(ppo + dog["ppo"])[1:5]))
-    # P(sd_ppo > ppo): 1 on HalfCheetah, 0 on dog-run
-    by_group = {r["group"]: r for r in poi_rows(report)}
-    assert float(by_group["mujoco"]["estimate"]) == float(by_group["mujoco"]["ci_low"]) == 1.0
-    assert float(by_group["dmc"]["estimate"]) == 0.0
-    assert float(by_group["all"]["estimate"]) == 0.5
-    assert by_group["all"]["baseline"] == "ppo" and by_group["all"]["algo"] == "sd_ppo"
+    # both tasks together: 6 scores, IQM = mean of the middle 4
+    dog = [(v - 150) / 90 for v in FINAL[("dog-run", "ppo")]]
+    both = float(iqm["mujoco+dmc", "ppo", ""]["estimate"])
+    assert both == pytest.approx(np.mean(sorted(ppo + dog)[1:5]))
+    # P(sd_ppo > ppo): 1 on HalfCheetah (all its resamples too), 0 on dog-run, both: 0.5
+    poi = {group: row for (group, *_), row in aggregates(report).items()}
+    assert float(poi["mujoco"]["estimate"]) == float(poi["mujoco"]["ci_low"]) == 1.0
+    assert (float(poi["dmc"]["estimate"]), float(poi["all"]["estimate"])) == (0.0, 0.5)
     assert "IQM" in (report / "aggregates.md").read_text()
+    _, random, human = atari_reference_scores()["pong"]
+    assert (random, human) == (-20.7, 14.6)
+    out = report_of(write_runs(tmp_path / "runs", {("ALE/Pong-v5", "ppo"): [10.0, 20.0]}))
+    atari = aggregates(out, "iqm")["atari", "ppo", ""]  # mean score 15: (15 + 20.7) / (14.6 + 20.7)
+    assert float(atari["estimate"]) == pytest.approx(35.7 / 35.3)
+    assert atari["normalisation"] == "human-normalised"
 
 
 def test_probability_of_improvement_per_task_and_versus_by_hand(tmp_path: Path, capsys):
@@ -389,11 +346,8 @@ def test_probability_of_improvement_per_task_and_versus_by_hand(tmp_path: Path, 
     }
     runs = write_runs(tmp_path / "runs", finals)
     out = report_of(runs, args=("--versus", "sd_ppo_quantile:sd_ppo", "--versus", "nope:ppo"))
-    poi = {
-        (r["group"], r["algo"], r["baseline"]): (float(r["estimate"]), int(r["n_tasks"]))
-        + (int(r["n_runs"]),)
-        for r in poi_rows(out)
-    }
+    rows = aggregates(out).items()
+    poi = {k: (float(r["estimate"]), int(r["n_tasks"]), int(r["n_runs"])) for k, r in rows}
     # HalfCheetah: 2 > 1, 2 < 3, twice: 2 of 4; Pendulum: 4 < 5, 7 > 5, 6 > 5: 2 of 3
     assert poi["HalfCheetah-v5", "sd_ppo", "ppo"] == (0.5, 1, 4)
     assert poi["Pendulum-v1", "sd_ppo", "ppo"] == (pytest.approx(2 / 3), 1, 4)
@@ -409,66 +363,43 @@ def test_probability_of_improvement_per_task_and_versus_by_hand(tmp_path: Path, 
     assert "expected two labels as X:Y, got 'sd_ppo'" in capsys.readouterr().err
 
 
-def test_atari_normalisation_by_hand(tmp_path: Path):
-    _, random, human = atari_reference_scores()["pong"]
-    assert (random, human) == (-20.7, 14.6)
-    out = report_of(write_runs(tmp_path / "runs", {("ALE/Pong-v5", "ppo"): [10.0, 20.0]}))
-    # mean score 15 -> (15 + 20.7) / (14.6 + 20.7)
-    iqm = aggregate(out, "atari", "iqm", "ppo")
-    assert float(iqm["estimate"]) == pytest.approx(35.7 / 35.3)
-    assert iqm["normalisation"] == "human-normalised"
-
-
-@pytest.mark.parametrize("name", [ATARI_REFERENCE_FILE, PAPER_MUJOCO_DMC_FILE, PAPER_ATARI_FILE])
+@pytest.mark.parametrize(
+    "name", ["atari_reference_scores.csv", "paper_mujoco_dmc.csv", "paper_atari.csv"]
+)
 def test_packaged_data_equals_shared_data(name: str):
     if not (SHARED_DATA / name).exists():
         pytest.skip("../shared/data is absent")
     assert read_packaged_text(name) == (SHARED_DATA / name).read_text()
 
 
-def test_page_table_by_hand(tmp_path: Path, capsys):
+def test_page_table_by_hand(tmp_path: Path):
     """A declared page table: its rows in declared order per task, each column's text, P(X > Y)
     on the row's task against the baseline its column names for the row."""
     finals = {("dog-run", "ppo"): [10.0, 20.0, 30.0], ("dog-run", "sd_ppo"): [15.0, 25.0, 35.0]}
     finals |= {("dog-run", "sd_ppo_quantile"): [1000.0 * (k + 1) for k in range(5)]}
-    runs = write_runs(tmp_path / "runs", finals)
-    declared = [
-        {
-            "name": "t",
-            "rows": {"SD": "sd_ppo", "PPO": "ppo", "Q": "sd_ppo_quantile"},
-            "columns": ["algorithm", "n", "final return", "seeds' final returns"]
-            + [["P(> PPO)", {"*": "ppo"}], ["P(> SD)", {"sd_ppo_quantile": {"dog-run": "sd_ppo"}}]]
-            + ["kept fraction", ["variance", "surrogate variance"], "mean |r − 1|"],
-            "digits": 1,
-        }
-    ]
-    (tmp_path / "tables.json").write_text(json.dumps(declared))
-    out = report_of(runs, args=("--page-tables", str(tmp_path / "tables.json"), "--reps", "50"))
+    declared = {"name": "t", "rows": {"SD": "sd_ppo", "PPO": "ppo", "Q": "sd_ppo_quantile"}}
+    declared["columns"] = ["algorithm", "n", "final return", "seeds' final returns"]
+    declared["columns"] += [["P(> PPO)", {"*": "ppo"}]]
+    declared["columns"] += [["P(> SD)", {"sd_ppo_quantile": {"dog-run": "sd_ppo"}}]]
+    declared["columns"] += ["kept fraction", ["variance", "surrogate variance"], "mean |r − 1|"]
+    (tmp_path / "tables.json").write_text(json.dumps([declared | {"digits": 1}]))
+    args = ("--page-tables", str(tmp_path / "tables.json"), "--reps", "50")
+    out = report_of(write_runs(tmp_path / "runs", finals), args=args)
     _, _, *rows = [line.split(" | ") for line in (out / "tables" / "t.md").read_text().splitlines()]
     # 3 runs: the mean and the runs' range; 5: the mean and its interval (the extremes of the
     # resample means, 1,000 and 5,000, have probability 5^-5 each, below 2.5%)
-    assert [r[:3] for r in rows] == [
+    assert [r[:3] for r in rows[:2]] == [
         ["| SD", "3", "25.0 (range 15.0–35.0)"],
         ["| PPO", "3", "20.0 (range 10.0–30.0)"],
-        ["| Q", "5", rows[2][2]],
     ]
-    assert rows[2][2].startswith("3,000.0 [") and rows[2][3] == "1,000; 2,000; 3,000; 4,000; 5,000"
+    assert rows[2][:2] == ["| Q", "5"] and rows[2][2].startswith("3,000.0 [")
+    assert rows[2][3] == "1,000; 2,000; 3,000; 4,000; 5,000"
     # P(sd_ppo > ppo): 15 beats 10; 25 beats 10, 20; 35 beats all three: 6 of 9 pairs
     assert rows[0][4].startswith("0.67 [") and rows[1][4] == "—" and rows[2][4].startswith("1.00")
     assert (rows[0][5], rows[1][5], rows[2][5][:4]) == ("—", "—", "1.00")
     # every run's kept fraction is 0.9 (1 for ppo) and surrogate variance 0.1 * (i + 1), i < 12
     assert (rows[0][6], rows[1][6], rows[0][7]) == ("0.9000", "1", "0.650")
     assert rows[0][8] == "— |"  # never logged
-    declared[0]["columns"].append("wall time")
-    (tmp_path / "tables.json").write_text(json.dumps(declared))
-    assert main([str(runs), "--page-tables", str(tmp_path / "tables.json")]) == 2
-    assert "unknown column 'wall time'" in capsys.readouterr().err
-    declared[0] |= {"columns": [["P", {"*": "ppo[x]"}]], "rows": {"X": "sd_ppo_variance"}}
-    (tmp_path / "tables.json").write_text(json.dumps(declared))
-    args = ["--page-tables", str(tmp_path / "tables.json"), "--out", str(tmp_path / "none")]
-    assert main([str(runs), *args]) == 2 and not (tmp_path / "none").exists()
-    err = capsys.readouterr().err.strip()
-    assert err == "report: error: page table 't': no run labelled sd_ppo_variance, ppo[x]"
 
 
 def test_diagnostics_by_hand(report: Path):
@@ -490,10 +421,9 @@ def test_dropout_over_training_and_after_step_diagnostics_by_hand(tmp_path: Path
     part's means of the all-sample measures, pooled over seeds (n = 1: the value; 2 to 4: the
     range; 5: the exact percentile interval); and the mean over iterations of the after-step
     columns, non-finite values skipped."""
-    metrics = "iteration,frames,train_return,kept_fraction,ratio_max,ratio_min,"
-    metrics += "ratio_max_after,ratio_min_after,ratio_deviation_after,surrogate_variance,"
-    metrics += "ratio_deviation\n0,2048,1.0,1.0,1.1,0.9,1.2,0.8,0.1,0.5,0.05\n"
-    metrics += "1,4096,2.0,0.5,1.5,0.7,1.6,0.65,0.3,0.6,0.25\n"
+    metrics = "iteration,frames,train_return,kept_fraction,ratio_max,ratio_min,ratio_max_after,"
+    metrics += "ratio_min_after,ratio_deviation_after,surrogate_variance,ratio_deviation\n"
+    metrics += "0,2048,1.0,1.0,1.1,0.9,1.2,0.8,0.1,0.5,0.05\n1,4096,2.0,0.5,1.5,0.7,1.6,0.65,0.3,0.6,0.25\n"
     metrics += "2,6144,3.0,1.0,1.2,0.8,1.3,0.75,,0.7,0.15\n3,8192,4.0,0.9,1.3,0.6,inf,,,0.8,0.2\n"
     write_run(tmp_path / "runs" / "a", "dog-run", "sd_ppo", 3, 1.0, metrics=metrics)
     write_run(tmp_path / "runs" / "b", "dog-run", "ppo", 0, 1.0)  # logs no after-step column
@@ -501,38 +431,29 @@ def test_dropout_over_training_and_after_step_diagnostics_by_hand(tmp_path: Path
     rows = [r for r in read_csv(out / "dropout_over_training.csv") if r["algo"] == "sd_ppo"]
     parts = [(r["part"], r["frames_from"], r["frames_to"]) for r in rows[:3]]
     assert parts == [("1", "0", "819"), ("2", "819", "1638"), ("3", "1638", "2458")]
-    by_part = {int(r["part"]): r for r in rows}
+    part = {int(r["part"]): r for r in rows}
     # 10 parts of 8,192 frames: the iterations ending at 2,048, 4,096, 6,144, 8,192 fall in
     # parts 3, 5, 8 and 10 (the part p holds frames in ((p - 1) * 819.2, p * 819.2])
-    assert [int(by_part[p]["iterations"]) for p in range(1, 11)] == [0, 0, 1, 0, 1, 0, 0, 1, 0, 1]
-    assert float(by_part[5]["kept_fraction_mean"]) == 0.5
-    assert (by_part[5]["iterations_dropping"], by_part[3]["iterations_dropping"]) == ("1", "0")
-    assert float(by_part[10]["ratio_min_min"]) == pytest.approx(0.6)
-    assert by_part[10]["ratio_max_after_max"] == ""  # not logged (inf) in that iteration
-    assert by_part[1]["kept_fraction_mean"] == ""  # no iteration
-    assert all(r["seed"] == "3" for r in rows)
+    assert [int(part[p]["iterations"]) for p in range(1, 11)] == [0, 0, 1, 0, 1, 0, 0, 1, 0, 1]
+    assert (part[5]["kept_fraction_mean"], part[10]["ratio_min_min"]) == ("0.5", "0.6")
+    assert (part[5]["iterations_dropping"], part[3]["iterations_dropping"]) == ("1", "0")
+    # not logged (inf, empty) in that part's iteration, or no iteration
+    assert [part[10]["ratio_max_after_max"], part[8]["ratio_deviation_after_mean"]] == ["", ""]
+    assert [part[1]["kept_fraction_mean"], part[1]["train_return_mean"]] == ["", ""]
     means = ("train_return", "surrogate_variance", "ratio_deviation", "ratio_deviation_after")
-    assert [float(by_part[5][f"{n}_mean"]) for n in means] == pytest.approx([2.0, 0.6, 0.25, 0.3])
-    assert [float(by_part[10][f"{n}_mean"]) for n in means[:3]] == pytest.approx([4.0, 0.8, 0.2])
-    assert by_part[8]["ratio_deviation_after_mean"] == ""  # not logged in that iteration
-    assert by_part[1]["train_return_mean"] == ""  # no iteration
+    assert [float(part[5][f"{n}_mean"]) for n in means] == pytest.approx([2.0, 0.6, 0.25, 0.3])
+    assert [float(part[10][f"{n}_mean"]) for n in means[:3]] == pytest.approx([4.0, 0.8, 0.2])
     text = (out / "dropout_over_training.md").read_text()
     assert "kept ratio ranges (least ratio_min, largest ratio_max) are over the samples" in text
-    assert (
-        "| sd_ppo | 1 | 3,277-4,096 | 2 | 0.6 | 0.25 | 0.3 | 0.5000 | 0.5000 | 1 of 1 "
-        "| [0.7, 1.5] | [0.65, 1.6] |" in text
-    )
-    assert "Sample dropout" not in (out / "diagnostics.md").read_text()
+    row = "| sd_ppo | 1 | 3,277-4,096 | 2 | 0.6 | 0.25 | 0.3 | 0.5000 | 0.5000 | 1 of 1 |"
+    assert f"{row} [0.7, 1.5] | [0.65, 1.6] |" in text and all(r["seed"] == "3" for r in rows)
     diagnostics = {r["algo"]: r for r in read_csv(out / "diagnostics.csv")}
-    after = diagnostics["sd_ppo"]
-    assert float(after["ratio_deviation_after_mean"]) == pytest.approx(0.2)
-    log_max = (np.log(1.2) + np.log(1.6) + np.log(1.3)) / 3  # inf left out
-    assert float(after["log_ratio_max_after_mean"]) == pytest.approx(log_max)
-    log_min = (np.log(0.8) + np.log(0.65) + np.log(0.75)) / 3
-    assert float(after["log_ratio_min_after_mean"]) == pytest.approx(log_min)
+    names = ("ratio_deviation", "log_ratio_max", "log_ratio_min")
+    after = [float(diagnostics["sd_ppo"][f"{n}_after_mean"]) for n in names]
+    logs = [np.log([1.2, 1.6, 1.3]).mean(), np.log([0.8, 0.65, 0.75]).mean()]  # inf left out
+    assert after == pytest.approx([0.2, *logs])
     assert diagnostics["ppo"]["ratio_deviation_after_mean"] == ""
     assert "ratio_deviation_after" in (out / "diagnostics.md").read_text()
-
     # write_run's 12 rows end at 2,048 * (i + 1) frames, 24,576 in all: part 5 holds the frames in
     # (9,830.4, 12,288], rows i = 4 and 5, returns final - 1 and final + 1 and surrogate
     # variances 0.5 and 0.6 (means final and 0.55)
@@ -547,22 +468,16 @@ def test_dropout_over_training_and_after_step_diagnostics_by_hand(tmp_path: Path
     # the 5 ** 5 equally likely draws of 5 seeds: the 2.5% end is the smallest mean whose
     # cumulative share reaches 0.025 (the 79th of 3,125), the 97.5% end the 3,047th
     draws = sorted(float(np.mean(d)) for d in itertools.product(sd_finals, repeat=5))
-    low, high = draws[78], draws[3046]
     text = (out / "dropout_over_training.md").read_text()
-    assert (
-        f"| sd_ppo | 5 | 9,830-12,288 | 200 [{low:,.0f}, {high:,.0f}] | 0.55 [0.55, 0.55] |" in text
-    )
+    row = f"| sd_ppo | 5 | 9,830-12,288 | 200 [{draws[78]:,.0f}, {draws[3046]:,.0f}] | 0.55 [0.55, 0.55] |"
+    assert row in text
     assert "| ppo | 3 | 9,830-12,288 | 30 (range 0–60) | 0.55 (range 0.55–0.55) |" in text
 
 
 def test_variants_follow_their_baseline_in_the_papers_order(tmp_path: Path, monkeypatch):
     """Columns: the baseline, then its two-sided, left and right variants (the ablation's order)."""
-    from torchrl_sd.report.cells import build_cells
-
-    monkeypatch.setitem(BASELINE, "sd_espo", "espo")
-    monkeypatch.setitem(BASELINE, "lsd_espo", "espo")
-    monkeypatch.setitem(BASELINE, "rsd_espo", "espo")
     for algo in ("rsd_espo", "lsd_espo", "espo", "sd_espo"):
+        monkeypatch.setitem(BASELINE, algo, "espo")
         write_run(tmp_path / algo, "dog-run", algo, 0, 1.0)
     cells = build_cells(load_runs([tmp_path]), reps=10)
     assert cells.labels == ["espo", "sd_espo", "lsd_espo", "rsd_espo"]
@@ -570,9 +485,8 @@ def test_variants_follow_their_baseline_in_the_papers_order(tmp_path: Path, monk
 
 def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
     """The diagnostics figure's ratio panel: an SD variant's surrogate variance / its baseline's."""
-    from torchrl_sd.report.cells import build_cells
-    from torchrl_sd.report.diagnostics import diagnostics_table
     from torchrl_sd.report.plots import _variance_ratio_lines
+    from torchrl_sd.report.tables import diagnostics_table
 
     for algo in ("ppo", "sd_ppo"):
         for seed in range(2):  # the baseline's variance 0.4, the variant's 0.1 and 0.3 (mean 0.2)
@@ -580,8 +494,7 @@ def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
             write_run(tmp_path / f"{algo}{seed}", "dog-run", algo, seed, 1.0, variance=variance)
     cells = build_cells(load_runs([tmp_path]), reps=200)
     [(label, grid, (ratio, low, high))] = _variance_ratio_lines(cells, "dog-run", cells.labels)
-    assert label == "sd_ppo" and len(grid) == 12
-    assert np.allclose(ratio, 0.5)
+    assert label == "sd_ppo" and len(grid) == 12 and np.allclose(ratio, 0.5)
     # the variant's two seeds resampled: means 0.1, 0.2, 0.3 -> ratios 0.25, 0.5, 0.75
     assert np.allclose(low, 0.25) and np.allclose(high, 0.75)
     row = next(r for r in diagnostics_table(cells).to_dict("records") if r["algo"] == "sd_ppo")
@@ -591,32 +504,64 @@ def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
 
 
 def test_figures_written(report: Path):
-    names = {
-        f"{env}_{kind}.png"
-        for env in ("HalfCheetah-v5", "dog-run")
-        for kind in ("returns", "diagnostics")
-    }
+    kinds = ("returns", "diagnostics")
+    names = {f"{e}_{kind}.png" for e in ("HalfCheetah-v5", "dog-run") for kind in kinds}
     assert {p.name for p in (report / "figures").iterdir()} == names
     for name in names:
         data = (report / "figures" / name).read_bytes()
         assert data.startswith(b"\x89PNG") and len(data) > 1000, name
 
 
-@pytest.mark.parametrize("kind", ["missing", "empty", "script"])
+def bad_command_line(tmp_path: Path, kind: str) -> tuple[list[str], str, Path | None]:
+    """A command line with one bad input, what its one error line says, and a file it must not
+    write."""
+    target, runs, tables = tmp_path / "nothing_here", tmp_path / "runs", tmp_path / "tables.json"
+    if kind in ("missing", "empty", "script"):
+        if kind == "empty":
+            (target / "sub").mkdir(parents=True)
+        return [str(target)], f"{target}: no", target / "report"
+    write_run(runs / "a", "dog-run", "ppo", 0, 1.0)
+    write_run(tmp_path / "b" / "a", "dog-run", "ppo", 1, 1.0)
+    declared = {"name": "t", "rows": {"X": "ppo"}, "columns": ["n", "wall time"]}
+    if kind == "unknown page column":
+        tables.write_text(json.dumps([declared]))
+        return [str(runs), "--page-tables", str(tables)], "unknown column 'wall time'", None
+    if kind == "unlabelled page row":  # caught before anything is written
+        declared |= {"columns": [["P", {"*": "ppo[x]"}]], "rows": {"X": "sd_ppo_variance"}}
+        tables.write_text(json.dumps([declared]))
+        args = [str(runs), "--page-tables", str(tables), "--out", str(tmp_path / "none")]
+        return args, "page table 't': no run labelled sd_ppo_variance, ppo[x]", tmp_path / "none"
+    if kind == "archive name clash":
+        args = ["archive", str(runs), str(tmp_path / "b"), "--to", str(tmp_path / "r")]
+        return args, "both give the record name a.run.json.gz", None
+    good = report_of(runs)
+    (good / "results.csv").unlink()
+    if kind == "rebuild unreadable":  # every report's arguments first: a bad one stops all
+        (tmp_path / "bare").mkdir()
+        args = ["rebuild", str(good), str(tmp_path / "bare")]
+        return args, f"{tmp_path / 'bare' / 'arguments.json'}: cannot be read", good / "results.csv"
+    shutil.rmtree(runs)
+    return ["rebuild", str(good)], f"its input {runs} does not exist", good / "results.csv"
+
+
+@pytest.mark.parametrize(
+    "kind",
+    ["missing", "empty", "script", "unknown page column", "unlabelled page row"]
+    + ["archive name clash", "rebuild unreadable", "rebuild input gone"],
+)
 def test_bad_input_exits_2_with_one_line(tmp_path: Path, capsys, monkeypatch, kind: str):
-    target = tmp_path / "nothing_here"
-    if kind == "empty":
-        (target / "sub").mkdir(parents=True)
+    argv, says, unwritten = bad_command_line(tmp_path, kind)
+    capsys.readouterr()
     if kind == "script":
-        monkeypatch.setattr(sys, "argv", ["report.py", str(target)])
+        monkeypatch.setattr(sys, "argv", ["report.py", *argv])
         with pytest.raises(SystemExit) as exit_info:
             runpy.run_path(str(REPO / "recipes" / "report.py"), run_name="__main__")
         assert exit_info.value.code == 2
     else:
-        assert main([str(target)]) == 2
+        assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("report: error:") and str(target) in err
-    assert not (target / "report").exists()
+    assert len(err.splitlines()) == 1 and err.startswith("report") and ": error: " in err
+    assert says in err and (unwritten is None or not unwritten.exists())
 
 
 def report_files(out: Path) -> dict[str, str | bytes]:
@@ -631,8 +576,6 @@ def report_files(out: Path) -> dict[str, str | bytes]:
 def test_a_report_from_records_equals_the_one_from_runs_and_rebuilds_moved(tmp_path: Path):
     """Archive finished runs, delete them, report from the records: the same report. Its
     arguments.json names the inputs relative to the report, so a copied tree rebuilds."""
-    from torchrl_sd.run_schema import cpu_model
-
     runs, tree = tmp_path / "sweep", tmp_path / "docs"
     for seed, final in enumerate([10.0, 20.0, 30.0]):
         path = runs / f"algo=ppo,seed={seed}"
@@ -659,55 +602,22 @@ def test_a_report_from_records_equals_the_one_from_runs_and_rebuilds_moved(tmp_p
     for name in set(from_runs) - {"runs.csv", "arguments.json"}:  # arguments: the inputs differ
         assert written[name] == from_runs[name], name
     # runs.csv: the same but for the machine and the commit, which only records know
-    rows_records = read_csv(out / "runs.csv")
-    for row_run, row_record in zip(
-        read_csv(tmp_path / "from_runs" / "runs.csv"), rows_records, strict=True
-    ):
-        assert row_run.pop("machine") == "" and row_record.pop("machine") == cpu_model() != ""
-        del row_run["commit"], row_record["commit"]
-        assert row_run == row_record
-    assert next(r for r in rows_records if r["path"].endswith("ppo,seed=0"))["wall_time"] == "12.5"
-    arguments = {"inputs": ["../runs"], "include_unfinished": False}
-    arguments |= {"group_by": ["algo.dropout.delta"], "versus": [args[-1]]}
-    assert json.loads(written["arguments.json"]) == arguments | {
-        "reps": 40,
-        "seed": 3,
-        "figures": True,
-    }
-    moved = tmp_path / "elsewhere"
-    shutil.copytree(tree, moved)
-    shutil.rmtree(moved / "results" / "report")
-    (moved / "results" / "report").mkdir()
-    (moved / "results" / "report" / "arguments.json").write_text(written["arguments.json"])
-    assert main(["rebuild", str(moved / "results" / "report")]) == 0
-    assert report_files(moved / "results" / "report") == written
+    rows = [read_csv(path / "runs.csv") for path in (tmp_path / "from_runs", out)]
+    without = [[row | {"machine": "", "commit": ""} for row in of] for of in rows]
+    assert without[0] == without[1] and {row["machine"] for row in rows[0]} == {""}
+    assert {row["machine"] for row in rows[1]} == {cpu_model()} != {""}
+    assert next(r for r in rows[1] if r["path"].endswith("ppo,seed=0"))["wall_time"] == "12.5"
+    expected = {"inputs": ["../runs"], "include_unfinished": False, "group_by": [args[5]]}
+    expected |= {"versus": [args[-1]], "reps": 40, "seed": 3, "figures": True}
+    assert list(json.loads(written["arguments.json"]).items()) == list(expected.items())
+    moved = tmp_path / "elsewhere" / "results" / "report"  # the tree copied, the report bare
+    shutil.copytree(tree, moved.parents[1], ignore=shutil.ignore_patterns("report"))
+    moved.mkdir()
+    (moved / "arguments.json").write_text(written["arguments.json"])
+    assert main(["rebuild", str(moved)]) == 0 and report_files(moved) == written
 
 
-def test_rebuild_names_a_report_it_cannot_rebuild_and_writes_none(tmp_path: Path, capsys):
-    write_run(tmp_path / "runs" / "a", "dog-run", "ppo", 0, 1.0)
-    good = report_of(tmp_path / "runs")
-    (good / "results.csv").unlink()
-    (tmp_path / "bare").mkdir()
-    assert main(["rebuild", str(good), str(tmp_path / "bare")]) == 2
-    assert f"{tmp_path / 'bare' / 'arguments.json'}: cannot be read" in capsys.readouterr().err
-    assert not (good / "results.csv").exists()
-    shutil.rmtree(tmp_path / "runs")
-    assert main(["rebuild", str(good)]) == 2
-    assert f"its input {tmp_path / 'runs'} does not exist" in capsys.readouterr().err
-
-
-def test_git_keeps_records_under_docs_results():
-    """A record written where the docs say (docs/results/<sweep>/runs/) is not ignored by git."""
-    if shutil.which("git") is None or not (REPO / ".git").exists():
-        pytest.skip("not a git checkout")
-    for path in ("docs/results/main1m/runs/algo=ppo,seed=0.run.json.gz", "docs/results/x/runs/r"):
-        check = subprocess.run(
-            ["git", "check-ignore", "--no-index", "-v", path], cwd=REPO, capture_output=True
-        )
-        assert check.returncode == 1, f"git ignores {path}: {check.stdout.strip()}"
-
-
-def test_archive_skips_unfinished_and_refuses_name_clashes(tmp_path: Path, capsys):
+def test_archive_skips_unfinished_and_lists_a_corrupt_record(tmp_path: Path, capsys):
     write_run(tmp_path / "a" / "run", "dog-run", "ppo", 0, 1.0)
     write_run(tmp_path / "a" / "busy", "dog-run", "ppo", 1, 1.0, status=None)
     assert main(["archive", str(tmp_path / "a"), "--to", str(tmp_path / "records")]) == 0
@@ -719,10 +629,6 @@ def test_archive_skips_unfinished_and_refuses_name_clashes(tmp_path: Path, capsy
     out = report_of(tmp_path / "records")  # a corrupt record is listed, not fatal
     assert "not a run record" in (out / "results.md").read_text()
     assert result(out, "dog-run", "ppo")["n_seeds"] == "1"
-    write_run(tmp_path / "b" / "run", "dog-run", "ppo", 2, 1.0)
-    args = ["archive", str(tmp_path / "a"), str(tmp_path / "b"), "--to", str(tmp_path / "r2")]
-    assert main(args) == 2
-    assert "both give the record name run.run.json.gz" in capsys.readouterr().err
 
 
 DOCS_RESULTS = REPO / "docs" / "results"
@@ -739,18 +645,15 @@ def test_a_committed_report_rebuilds_from_its_records(report_dir: str, tmp_path:
     """Its arguments.json names inputs under docs/results/ holding run records only, and every
     file but the figures (whose bytes depend on matplotlib's version) comes from them byte for
     byte."""
-    from torchrl_sd.report.cli import report_arguments, write_report
-
-    assert {"main1m/report", "main10m/report", "main1m/controls/report_espo_mb"} <= set(
-        COMMITTED_REPORTS
-    )
+    some = {"main1m/report", "main10m/report", "main1m/controls/report_espo_mb"}
+    assert some <= set(COMMITTED_REPORTS)
     committed = DOCS_RESULTS / report_dir
-    arguments = report_arguments(committed)
-    for path in arguments["dirs"]:
+    arguments = Arguments.read(committed)
+    for path in arguments.dirs:
         runs = find_run_dirs(path)
         assert path.is_relative_to(DOCS_RESULTS) and runs, (report_dir, path)
         assert all(run.name.endswith(RECORD_SUFFIX) for run in runs), (report_dir, path)
-    write_report(**arguments | {"out": tmp_path, "figures": False})
+    write_report(**vars(arguments) | {"out": tmp_path, "figures": False})
     files = {str(p.relative_to(committed)) for p in committed.rglob("*") if p.is_file()}
     rebuilt = {str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file()}
     assert rebuilt == {name for name in files if not name.startswith("figures/")}

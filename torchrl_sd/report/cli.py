@@ -14,7 +14,7 @@ from typing import Any
 
 import pandas as pd
 
-from torchrl_sd.report import tables
+from torchrl_sd.report import plots, tables
 from torchrl_sd.report.cells import build_cells
 from torchrl_sd.report.runs import RECORD_SUFFIX, archive, find_run_dirs, load_runs
 
@@ -71,8 +71,7 @@ class Arguments:
 
 def write_report(dirs: Sequence[str | Path], out: Path, **options: Any) -> dict[str, object]:
     """Write the report of the runs under ``dirs`` into ``out`` and its ``arguments.json``;
-    ``options``: the other fields of :class:`Arguments`. Returns ``runs``, ``counted``, ``files``
-    and ``warnings``."""
+    ``options``: the other fields of :class:`Arguments`. Returns ``runs``, ``counted``, ``files``."""
     a = Arguments(dirs, Path(out), **options)
     if a.reps < 1:
         raise ValueError(f"reps must be at least 1, got {a.reps}")
@@ -107,16 +106,10 @@ def write_report(dirs: Sequence[str | Path], out: Path, **options: Any) -> dict[
             (a.out / name).write_text(content)
         else:
             tables.write_csv(a.out / name, content)
-    written, warnings = [a.out / name for name in files], []
-    if a.figures:
-        try:
-            from torchrl_sd.report.plots import write_figures
-        except ImportError as error:  # matplotlib missing
-            warnings.append(f"no figures: {error}")
-        else:
-            written.extend(write_figures(cells, a.out / "figures"))
+    written = [a.out / name for name in files]
+    written += plots.write_figures(cells, a.out / "figures") if a.figures else []
     counted = sum(run.counted(a.include_unfinished) for run in runs)
-    return {"runs": len(runs), "counted": counted, "files": written, "warnings": warnings}
+    return {"runs": len(runs), "counted": counted, "files": written}
 
 
 def rebuild_report(out: Path) -> dict[str, object]:
@@ -206,7 +199,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         for report in reports:
             summary = write_report(**vars(report))
-            say("warning", summary["warnings"])
             runs, counted, files = summary["runs"], summary["counted"], len(summary["files"])
             if command is None:
                 left = f"{runs - counted} left out (see results.md); wrote {files} files to"

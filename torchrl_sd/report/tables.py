@@ -147,10 +147,8 @@ def runs_table(runs: list[Run], include_unfinished: bool = False) -> pd.DataFram
     rows = []
     for run in runs:
         record = run.record or {}
-        commit, dirty = (
-            (record.get("git") or {}).get("commit"),
-            (record.get("git") or {}).get("dirty"),
-        )
+        git = record.get("git") or {}
+        commit = git.get("commit")
         rows.append(
             {"path": str(run.path), "env": run.env, "algo": run.label, "seed": run.seed}
             | {"status": run.status, "counted": run.counted(include_unfinished)}
@@ -159,7 +157,7 @@ def runs_table(runs: list[Run], include_unfinished: bool = False) -> pd.DataFram
             | {"reason": run.reason_not_counted(include_unfinished)}
             | {"wall_time": run.summary.get("wall_time")}
             | {"machine": (record.get("machine") or {}).get("cpu") if run.record else None}
-            | {"commit": commit + "+changes" if commit and dirty else commit}
+            | {"commit": commit + "+changes" if commit and git.get("dirty") else commit}
         )
     return frame(rows, RUNS_COLUMNS)
 
@@ -168,11 +166,8 @@ def _cell_text(cell: Cell | None, evaluation: bool) -> str:
     """A cell of results.md: ``mean [low, high]`` at the mean's precision, and its n."""
     if cell is None:
         return ""
-    mean, low, high = (
-        (cell.eval_mean, cell.eval_ci_low, cell.eval_ci_high)
-        if evaluation
-        else (cell.mean, cell.ci_low, cell.ci_high)
-    )
+    prefix = "eval_" if evaluation else ""
+    mean, low, high = (getattr(cell, prefix + name) for name in ("mean", "ci_low", "ci_high"))
     text = format_number(mean)
     if mean is not None and cell.best_in_group and not evaluation:
         text = f"**{text}**"
@@ -352,12 +347,8 @@ DIAGNOSTIC_SUMMARIES: tuple[str, ...] = tuple(
     "early_stop_step ratio_deviation_after log_ratio_max_after log_ratio_min_after".split()
 )
 assert {name.removeprefix("log_") for name in DIAGNOSTIC_SUMMARIES} <= set(METRIC_COLUMNS)
-SUMMARY_STATISTICS: tuple[str, ...] = ("mean", "std", "ci_low", "ci_high")
-DIAGNOSTICS_COLUMNS: tuple[str, ...] = (
-    "env",
-    "algo",
-    "n_seeds",
-    *(f"{n}_{s}" for n in DIAGNOSTIC_SUMMARIES for s in SUMMARY_STATISTICS),
+DIAGNOSTICS_COLUMNS: tuple[str, ...] = ("env", "algo", "n_seeds") + tuple(
+    f"{n}_{s}" for n in DIAGNOSTIC_SUMMARIES for s in ("mean", "std", "ci_low", "ci_high")
 )
 TRAINING_PARTS = 10
 #: The metrics columns over all samples averaged over a part's iterations, with their headers.

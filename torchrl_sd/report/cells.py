@@ -14,10 +14,6 @@ from typing import Any
 from torchrl_sd.report import stats
 from torchrl_sd.report.runs import FAMILIES, UNFINISHED, VARIANT_PREFIXES, Run
 
-ATARI_REFERENCE_FILE = "atari_reference_scores.csv"
-PAPER_MUJOCO_DMC_FILE = "paper_mujoco_dmc.csv"
-PAPER_ATARI_FILE = "paper_atari.csv"
-
 
 def env_key(name: str) -> str:
     """A spelling-independent key of an environment name.
@@ -25,39 +21,30 @@ def env_key(name: str) -> str:
     >>> env_key("HalfCheetah-v5"), env_key("ALE/Pong-v5"), env_key("dog_run"), env_key("walker.walk")
     ('halfcheetah', 'pong', 'dog-run', 'walker-walk')
     """
-    base = name.rsplit("/", 1)[-1]
-    base = re.sub(r"-v\d+$", "", base)
-    base = re.sub(r"NoFrameskip$|Deterministic$", "", base)
+    base = re.sub(r"(NoFrameskip|Deterministic)?(-v\d+)?$", "", name.rsplit("/", 1)[-1])
     return base.lower().replace("_", "-").replace(".", "-")
 
 
 def read_packaged_text(filename: str) -> str:
-    """The text of a data file of this package."""
+    """The text of a data file of this package (a copy of ``shared/data``)."""
     return resources.files(__package__).joinpath(filename).read_text()
-
-
-def _rows(filename: str) -> list[dict[str, str]]:
-    return list(csv.DictReader(io.StringIO(read_packaged_text(filename))))
 
 
 @cache
 def atari_reference_scores() -> dict[str, tuple[str, float, float]]:
-    """env key -> ``(game, random, human)`` for the 55 games of the reference table."""
-    table = {}
-    for row in _rows(ATARI_REFERENCE_FILE):
-        entry = (row["game"], float(row["random"]), float(row["human"]))
-        table[env_key(row["ale_id"])] = entry
-        table[env_key(row["game"])] = entry
-    return table
+    """env key (of the ALE id and of the game) -> ``(game, random, human)``, for the 55 games."""
+    rows = csv.DictReader(io.StringIO(read_packaged_text("atari_reference_scores.csv")))
+    entries = [(row, (row["game"], float(row["random"]), float(row["human"]))) for row in rows]
+    return {env_key(row[key]): entry for row, entry in entries for key in ("ale_id", "game")}
 
 
 @cache
 def paper_env_order() -> dict[str, int]:
     """env key -> position of the task in the paper's tables (to order the rows like the paper)."""
     order: dict[str, int] = {}
-    for filename, name_column in ((PAPER_MUJOCO_DMC_FILE, "task"), (PAPER_ATARI_FILE, "game")):
-        for row in _rows(filename):
-            order.setdefault(env_key(row[name_column]), len(order))
+    for filename, column in (("paper_mujoco_dmc.csv", "task"), ("paper_atari.csv", "game")):
+        for row in csv.DictReader(io.StringIO(read_packaged_text(filename))):
+            order.setdefault(env_key(row[column]), len(order))
     return order
 
 

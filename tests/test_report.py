@@ -92,8 +92,7 @@ def report_of(*dirs: Path, args: tuple[str, ...] = ()) -> Path:
 
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A nested sweep: 2 envs x {ppo, sd_ppo} x 3 seeds, plus a failed, an unfinished and a corrupt
-    run."""
+    """A nested sweep: 2 envs x {ppo, sd_ppo} x 3 seeds, a failed, an unfinished, a corrupt run."""
     root = tmp_path_factory.mktemp("runs") / "multirun" / "2025-01-01"
     for index, ((env, algo), seed) in enumerate((key, s) for key in FINAL for s in range(3)):
         evaluation = FINAL[env, algo][seed] + 10.0 if env == "HalfCheetah-v5" else None
@@ -129,7 +128,9 @@ def aggregates(report: Path, metric: str = "probability_of_improvement") -> dict
     return {(r["group"], r["algo"], r["baseline"]): r for r in rows if r["metric"] == metric}
 
 
-def test_final_return_definition(tmp_path: Path):
+def test_final_return_definition_and_config_read_literally(tmp_path: Path, monkeypatch):
+    """The final returns' definitions; a config that asks for the machine's environment gets its
+    text, never the value."""
     run = load_run(write_run(tmp_path / "r", "dog-run", "ppo", 0, 123.0))
     assert run.final_return == pytest.approx(123.0) and run.warnings == []
     summary = json.loads((run.path / "summary.json").read_text()) | {"final_return": 100.0}
@@ -145,32 +146,25 @@ def test_final_return_definition(tmp_path: Path):
     assert final_eval_return([5.0, float("nan")]) is None and final_eval_return([]) is None
     assert main([str(run.path), "--no-figures", "--reps", "10"]) == 0  # default out: DIR/report
     assert (run.path / "report" / "results.md").exists()
-
-
-def test_config_interpolations_are_read_literally(tmp_path: Path, monkeypatch):
-    """A config that asks for the machine's environment gets its text, never the value."""
     monkeypatch.setenv("SOME_VAR", "value-of-the-machine")
-    run = write_run(tmp_path / "runs" / "a", "dog-run", "ppo", 0, 5.0)
+    run = write_run(tmp_path / "literal" / "a", "dog-run", "ppo", 0, 5.0)
     config = (run / "config.yaml").read_text().replace("name: ppo", "name: ${oc.env:SOME_VAR}")
     (run / "config.yaml").write_text(config + "logger:\n  project: x${oc.env:SOME_VAR}\n")
-    out = report_of(tmp_path / "runs")
+    out = report_of(tmp_path / "literal")
     texts = {path.name: path.read_bytes() for path in out.rglob("*") if path.is_file()}
     assert len(texts) == 10 and not [n for n, t in texts.items() if b"value-of-the-machine" in t]
     assert result(out, "dog-run", "${oc.env:SOME_VAR}")["n_seeds"] == "1"
     assert "algo.name, logger.project read literally" in texts["results.md"].decode()
 
 
-@pytest.mark.parametrize(("env", "algo"), list(FINAL))
-def test_results_mean_std_and_interval_by_hand(report: Path, env: str, algo: str):
-    row, finals = result(report, env, algo), FINAL[(env, algo)]
-    assert (row["n_seeds"], row["baseline"]) == ("3", "ppo")
-    assert float(row["mean"]) == pytest.approx(sum(finals) / 3)
-    assert float(row["std"]) == pytest.approx(statistics.stdev(finals))
-    # with 3 seeds each extreme resample (all three the lowest) has probability 1/27 > 2.5%
-    assert (float(row["ci_low"]), float(row["ci_high"])) == (min(finals), max(finals))
-
-
-def test_results_md_and_csv_mark_pairs_and_runs_left_out(report: Path):
+def test_results_by_hand_mark_pairs_and_runs_left_out(report: Path):
+    for (env, algo), finals in FINAL.items():
+        row = result(report, env, algo)
+        assert (row["n_seeds"], row["baseline"]) == ("3", "ppo")
+        assert float(row["mean"]) == pytest.approx(sum(finals) / 3)
+        assert float(row["std"]) == pytest.approx(statistics.stdev(finals))
+        # with 3 seeds each extreme resample (all three the lowest) has probability 1/27 > 2.5%
+        assert (float(row["ci_low"]), float(row["ci_high"])) == (min(finals), max(finals))
     with open(report / "results.csv", newline="") as handle:
         header = next(csv.reader(handle))
     assert header[:8] == "env algo baseline n_seeds mean std n_failed better_than_baseline".split()
@@ -202,7 +196,9 @@ def test_results_md_and_csv_mark_pairs_and_runs_left_out(report: Path):
     assert len(runs) == 15 and sum(row["counted"] == "true" for row in runs) == 12
 
 
-def test_include_unfinished_and_group_by(sweep: Path, tmp_path: Path):
+def test_columns_include_unfinished_group_by_and_variants_order(sweep, tmp_path, monkeypatch):
+    """--include-unfinished, --group-by; the baseline, then its two-sided, left and right
+    variants (the ablation's order)."""
     row = result(report_of(sweep, args=("--include-unfinished",)), "HalfCheetah-v5", "ppo")
     assert row["n_seeds"] == "4"
     assert float(row["mean"]) == pytest.approx((1000 + 1100 + 1300 + 9999) / 4)
@@ -217,6 +213,11 @@ def test_include_unfinished_and_group_by(sweep: Path, tmp_path: Path):
     assert set(rows) == {"ppo", "sd_ppo[delta=0.1]", "sd_ppo[delta=0.5]"}
     split = rows["sd_ppo[delta=0.5]"]
     assert (split["baseline"], split["better_than_baseline"]) == ("ppo", "true")
+    for algo in ("rsd_espo", "lsd_espo", "espo", "sd_espo"):
+        monkeypatch.setitem(BASELINE, algo, "espo")
+        write_run(tmp_path / "espo" / algo, "dog-run", algo, 0, 1.0)
+    cells = build_cells(load_runs([tmp_path / "espo"]), reps=10)
+    assert cells.labels == ["espo", "sd_espo", "lsd_espo", "rsd_espo"]
 
 
 def test_estimators_by_hand_and_against_rliable():
@@ -235,7 +236,9 @@ def test_estimators_by_hand_and_against_rliable():
         stats.probability_of_improvement({"a": [1.0]}, {"b": [1.0]})
 
 
-def test_exact_resamples_and_interval_by_hand():
+def test_resamples_exact_by_hand_and_drawn_seeded_by_the_data(monkeypatch):
+    """Exact up to the limit; above it, the same runs give the same interval whatever the tasks
+    are named or the runs' order."""
     counts, probability = stats.resamples_of(5)
     assert len({tuple(row) for row in counts.tolist()}) == len(counts) == 126  # C(9, 5)
     assert (counts.sum(axis=1) == 5).all() and probability.sum() == pytest.approx(1.0, abs=1e-15)
@@ -251,6 +254,18 @@ def test_exact_resamples_and_interval_by_hand():
     assert stats.probability_of_improvement({"a": [3.0, 4.0]}, {"a": [1.0, 3.0]})[1] == 0.5
     with pytest.raises(ValueError, match=r"got \(0,\)"):
         stats.bootstrap_mean_interval([])
+    monkeypatch.setattr(stats, "EXACT_LIMIT", 0)
+    np.random.seed(7)
+    expected_next = np.random.random()
+    np.random.seed(7)
+    scores = [0.1, 0.5, 0.9, 0.3, 0.7, 0.15]
+    first = stats.aggregate_interval({"HalfCheetah-v5": scores}, "iqm", reps=300, seed=3)
+    assert np.random.random() == expected_next  # the global generator is left alone
+    assert stats.aggregate_interval({"mujoco": scores[::-1]}, "iqm", reps=300, seed=3) == first
+    assert stats.aggregate_interval({"mujoco": scores}, "iqm", reps=300, seed=4) != first
+    # the exact case above, by 20,000 draws
+    drawn = stats.bootstrap_mean_interval([0.0, 10.0, 0.0, 0.0, 0.0], reps=20000)
+    assert [float(v) for v in drawn] == [2.0, 0.0, 6.0]
 
 
 @pytest.mark.parametrize("statistic", list(stats.AGGREGATE_STATISTICS))
@@ -271,41 +286,6 @@ def test_statistics_of_resamples_equal_the_statistic_of_each_resample_written_ou
     for row, value in enumerate(values):
         tasks = [np.repeat(s, c[row]) for s, c in zip(strata, counts, strict=True)]
         assert value == pytest.approx(direct(tasks), abs=1e-12)
-
-
-def test_bootstrap_above_the_exact_limit_is_seeded_by_the_data(monkeypatch):
-    """The same runs give the same interval whatever the tasks are named or the runs' order."""
-    monkeypatch.setattr(stats, "EXACT_LIMIT", 0)
-    np.random.seed(7)
-    expected_next = np.random.random()
-    np.random.seed(7)
-    scores = [0.1, 0.5, 0.9, 0.3, 0.7, 0.15]
-    first = stats.aggregate_interval({"HalfCheetah-v5": scores}, "iqm", reps=300, seed=3)
-    assert np.random.random() == expected_next  # the global generator is left alone
-    assert stats.aggregate_interval({"mujoco": scores[::-1]}, "iqm", reps=300, seed=3) == first
-    assert stats.aggregate_interval({"mujoco": scores}, "iqm", reps=300, seed=4) != first
-    # the exact case above, by 20,000 draws
-    drawn = stats.bootstrap_mean_interval([0.0, 10.0, 0.0, 0.0, 0.0], reps=20000)
-    assert [float(v) for v in drawn] == [2.0, 0.0, 6.0]
-
-
-def test_curves_and_ratios_by_hand():
-    grid = np.array([0.0, 5.0, 10.0, 15.0])
-    first = stats.interpolate_on_grid([0, 10], [0.0, 10.0], grid)
-    second = stats.interpolate_on_grid([0, 10, 10], [2.0, 0.0, 12.0], grid)  # repeated frame
-    curves = np.array([first, second])
-    assert curves[1].tolist()[:3] == [2.0, 7.0, 12.0] and np.isnan(curves[0, 3])
-    mean, low, high = stats.bootstrap_mean_interval(curves, reps=4000)
-    assert mean[:3].tolist() == [1.0, 6.0, 11.0] and np.isnan(mean[3])
-    # point 0: runs 0 and 2, resample means 0, 1, 2 -> the band is [0, 2]
-    assert (low[0], high[0]) == (0.0, 2.0)
-    x, y = np.array([[2.0, 4.0], [2.0, 8.0]]), np.array([[1.0, 2.0], [1.0, 4.0]])
-    ratio, low, high = stats.bootstrap_ratio_interval(x, y)
-    # column 1, x and y resampled separately: means 4, 6, 8 and 2, 3, 4 (probabilities 1/4, 1/2,
-    # 1/4); the extreme ratios 4 / 4 and 8 / 2 each have probability 1/16 > 2.5%
-    assert (ratio.tolist(), low.tolist(), high.tolist()) == ([2.0, 2.0], [2.0, 1.0], [2.0, 4.0])
-    with pytest.raises(ValueError, match="alike"):
-        stats.bootstrap_ratio_interval(x, y[:, :1])
 
 
 def test_aggregates_and_atari_normalisation_by_hand(report: Path, tmp_path: Path):
@@ -363,13 +343,11 @@ def test_probability_of_improvement_per_task_and_versus_by_hand(tmp_path: Path, 
     assert "expected two labels as X:Y, got 'sd_ppo'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(
-    "name", ["atari_reference_scores.csv", "paper_mujoco_dmc.csv", "paper_atari.csv"]
-)
-def test_packaged_data_equals_shared_data(name: str):
-    if not (SHARED_DATA / name).exists():
+def test_packaged_data_equals_shared_data():
+    if not SHARED_DATA.exists():
         pytest.skip("../shared/data is absent")
-    assert read_packaged_text(name) == (SHARED_DATA / name).read_text()
+    for name in ("atari_reference_scores.csv", "paper_mujoco_dmc.csv", "paper_atari.csv"):
+        assert read_packaged_text(name) == (SHARED_DATA / name).read_text(), name
 
 
 def test_page_table_by_hand(tmp_path: Path):
@@ -402,7 +380,7 @@ def test_page_table_by_hand(tmp_path: Path):
     assert rows[0][8] == "— |"  # never logged
 
 
-def test_diagnostics_by_hand(report: Path):
+def test_diagnostics_by_hand_and_figures_written(report: Path):
     rows = read_csv(report / "diagnostics.csv")
     row = next(r for r in rows if r["env"] == "HalfCheetah-v5" and r["algo"] == "sd_ppo")
     assert int(row["n_seeds"]) == 3
@@ -414,6 +392,12 @@ def test_diagnostics_by_hand(report: Path):
     assert row["early_stop_step_mean"] == ""  # never logged
     text = (report / "diagnostics.md").read_text()
     assert "## HalfCheetah-v5" in text and "| sd_ppo | 3 | 0.65 [0.65, 0.65] |" in text
+    kinds = ("returns", "diagnostics")
+    names = {f"{e}_{kind}.png" for e in ("HalfCheetah-v5", "dog-run") for kind in kinds}
+    assert {p.name for p in (report / "figures").iterdir()} == names
+    for name in names:
+        data = (report / "figures" / name).read_bytes()
+        assert data.startswith(b"\x89PNG") and len(data) > 1000, name
 
 
 def test_dropout_over_training_and_after_step_diagnostics_by_hand(tmp_path: Path):
@@ -474,19 +458,28 @@ def test_dropout_over_training_and_after_step_diagnostics_by_hand(tmp_path: Path
     assert "| ppo | 3 | 9,830-12,288 | 30 (range 0–60) | 0.55 (range 0.55–0.55) |" in text
 
 
-def test_variants_follow_their_baseline_in_the_papers_order(tmp_path: Path, monkeypatch):
-    """Columns: the baseline, then its two-sided, left and right variants (the ablation's order)."""
-    for algo in ("rsd_espo", "lsd_espo", "espo", "sd_espo"):
-        monkeypatch.setitem(BASELINE, algo, "espo")
-        write_run(tmp_path / algo, "dog-run", algo, 0, 1.0)
-    cells = build_cells(load_runs([tmp_path]), reps=10)
-    assert cells.labels == ["espo", "sd_espo", "lsd_espo", "rsd_espo"]
-
-
-def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
-    """The diagnostics figure's ratio panel: an SD variant's surrogate variance / its baseline's."""
+def test_curves_and_the_variance_ratio_panel_by_hand(tmp_path: Path):
+    """Curves on a grid, their bands, and the diagnostics figure's ratio panel: an SD variant's
+    surrogate variance / its baseline's."""
     from torchrl_sd.report.plots import _variance_ratio_lines
     from torchrl_sd.report.tables import diagnostics_table
+
+    grid = np.array([0.0, 5.0, 10.0, 15.0])
+    first = stats.interpolate_on_grid([0, 10], [0.0, 10.0], grid)
+    second = stats.interpolate_on_grid([0, 10, 10], [2.0, 0.0, 12.0], grid)  # repeated frame
+    curves = np.array([first, second])
+    assert curves[1].tolist()[:3] == [2.0, 7.0, 12.0] and np.isnan(curves[0, 3])
+    mean, low, high = stats.bootstrap_mean_interval(curves, reps=4000)
+    assert mean[:3].tolist() == [1.0, 6.0, 11.0] and np.isnan(mean[3])
+    # point 0: runs 0 and 2, resample means 0, 1, 2 -> the band is [0, 2]
+    assert (low[0], high[0]) == (0.0, 2.0)
+    x, y = np.array([[2.0, 4.0], [2.0, 8.0]]), np.array([[1.0, 2.0], [1.0, 4.0]])
+    ratio, low, high = stats.bootstrap_ratio_interval(x, y)
+    # column 1, x and y resampled separately: means 4, 6, 8 and 2, 3, 4 (probabilities 1/4, 1/2,
+    # 1/4); the extreme ratios 4 / 4 and 8 / 2 each have probability 1/16 > 2.5%
+    assert (ratio.tolist(), low.tolist(), high.tolist()) == ([2.0, 2.0], [2.0, 1.0], [2.0, 4.0])
+    with pytest.raises(ValueError, match="alike"):
+        stats.bootstrap_ratio_interval(x, y[:, :1])
 
     for algo in ("ppo", "sd_ppo"):
         for seed in range(2):  # the baseline's variance 0.4, the variant's 0.1 and 0.3 (mean 0.2)
@@ -503,65 +496,50 @@ def test_variance_ratio_panel_divides_by_the_baseline(tmp_path: Path):
     assert row["surrogate_variance_std"] == pytest.approx(statistics.stdev([0.1, 0.3]))
 
 
-def test_figures_written(report: Path):
-    kinds = ("returns", "diagnostics")
-    names = {f"{e}_{kind}.png" for e in ("HalfCheetah-v5", "dog-run") for kind in kinds}
-    assert {p.name for p in (report / "figures").iterdir()} == names
-    for name in names:
-        data = (report / "figures" / name).read_bytes()
-        assert data.startswith(b"\x89PNG") and len(data) > 1000, name
+#: A command line with one bad input ({t}: the test's directory) and what its error line says.
+BAD_INPUTS = {
+    "missing": ("{t}/none", "{t}/none: no such file or directory"),
+    "empty": ("{t}/empty", "{t}/empty: no run in it"),
+    "script": ("{t}/none", "{t}/none: no such file or directory"),
+    "page column": ("{t}/runs --page-tables {t}/column.json", "unknown column 'wall time'"),
+    "page row": ("{t}/runs --page-tables {t}/row.json --out {t}/none", "sd_ppo_variance, ppo[x]"),
+    "record name clash": (
+        "archive {t}/runs {t}/b --to {t}/r",
+        "give the record name a.run.json.gz",
+    ),
+    "rebuild unreadable": ("rebuild {t}/runs_report {t}/empty", "{t}/empty/arguments.json: cannot"),
+    "rebuild input gone": ("rebuild {t}/gone_report", "its input {t}/gone does not exist"),
+}
 
 
-def bad_command_line(tmp_path: Path, kind: str) -> tuple[list[str], str, Path | None]:
-    """A command line with one bad input, what its one error line says, and a file it must not
-    write."""
-    target, runs, tables = tmp_path / "nothing_here", tmp_path / "runs", tmp_path / "tables.json"
-    if kind in ("missing", "empty", "script"):
-        if kind == "empty":
-            (target / "sub").mkdir(parents=True)
-        return [str(target)], f"{target}: no", target / "report"
-    write_run(runs / "a", "dog-run", "ppo", 0, 1.0)
-    write_run(tmp_path / "b" / "a", "dog-run", "ppo", 1, 1.0)
+@pytest.mark.parametrize("kind", list(BAD_INPUTS))
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(
+    tmp_path: Path, capsys, monkeypatch, kind
+):
+    for name in ("runs", "b", "gone"):
+        write_run(tmp_path / name / "a", "dog-run", "ppo", 0, 1.0)
+    (tmp_path / "empty" / "sub").mkdir(parents=True)
     declared = {"name": "t", "rows": {"X": "ppo"}, "columns": ["n", "wall time"]}
-    if kind == "unknown page column":
-        tables.write_text(json.dumps([declared]))
-        return [str(runs), "--page-tables", str(tables)], "unknown column 'wall time'", None
-    if kind == "unlabelled page row":  # caught before anything is written
-        declared |= {"columns": [["P", {"*": "ppo[x]"}]], "rows": {"X": "sd_ppo_variance"}}
-        tables.write_text(json.dumps([declared]))
-        args = [str(runs), "--page-tables", str(tables), "--out", str(tmp_path / "none")]
-        return args, "page table 't': no run labelled sd_ppo_variance, ppo[x]", tmp_path / "none"
-    if kind == "archive name clash":
-        args = ["archive", str(runs), str(tmp_path / "b"), "--to", str(tmp_path / "r")]
-        return args, "both give the record name a.run.json.gz", None
-    good = report_of(runs)
-    (good / "results.csv").unlink()
-    if kind == "rebuild unreadable":  # every report's arguments first: a bad one stops all
-        (tmp_path / "bare").mkdir()
-        args = ["rebuild", str(good), str(tmp_path / "bare")]
-        return args, f"{tmp_path / 'bare' / 'arguments.json'}: cannot be read", good / "results.csv"
-    shutil.rmtree(runs)
-    return ["rebuild", str(good)], f"its input {runs} does not exist", good / "results.csv"
-
-
-@pytest.mark.parametrize(
-    "kind",
-    ["missing", "empty", "script", "unknown page column", "unlabelled page row"]
-    + ["archive name clash", "rebuild unreadable", "rebuild input gone"],
-)
-def test_bad_input_exits_2_with_one_line(tmp_path: Path, capsys, monkeypatch, kind: str):
-    argv, says, unwritten = bad_command_line(tmp_path, kind)
+    (tmp_path / "column.json").write_text(json.dumps([declared]))
+    declared |= {"columns": [["P", {"*": "ppo[x]"}]], "rows": {"X": "sd_ppo_variance"}}
+    (tmp_path / "row.json").write_text(json.dumps([declared]))
+    reports = [report_of(tmp_path / "runs"), report_of(tmp_path / "gone")]
+    for report in reports:
+        (report / "results.csv").unlink()  # a rebuild that stops writes none of them again
+    shutil.rmtree(tmp_path / "gone")
+    argv, says = (text.format(t=tmp_path) for text in BAD_INPUTS[kind])
     capsys.readouterr()
     if kind == "script":
-        monkeypatch.setattr(sys, "argv", ["report.py", *argv])
+        monkeypatch.setattr(sys, "argv", ["report.py", *argv.split()])
         with pytest.raises(SystemExit) as exit_info:
             runpy.run_path(str(REPO / "recipes" / "report.py"), run_name="__main__")
         assert exit_info.value.code == 2
     else:
-        assert main(argv) == 2
+        assert main(argv.split()) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("report") and ": error: " in err
-    assert says in err and (unwritten is None or not unwritten.exists())
+    assert says in err and not (tmp_path / "none").exists()
+    assert not [report for report in reports if (report / "results.csv").exists()]
 
 
 def report_files(out: Path) -> dict[str, str | bytes]:
@@ -670,10 +648,7 @@ def assert_same_csv(rebuilt: Path, committed: Path) -> None:
     rows = [list(csv.reader(path.open(newline=""))) for path in (rebuilt, committed)]
     assert [len(r) for r in rows[0]] == [len(r) for r in rows[1]], committed.name
     for new, old in zip(sum(rows[0], []), sum(rows[1], []), strict=True):
-        try:
-            numbers = float(new), float(old)
-        except ValueError:
-            assert new == old, (committed.name, new, old)
-            continue
-        close = math.isclose(*numbers, rel_tol=1e-12, abs_tol=1e-300)
-        assert close or new == old, (committed.name, new, old)
+        same = new == old or math.isclose(
+            float(new), float(old), rel_tol=1e-12
+        )  # else: not numbers
+        assert same, (committed.name, new, old)

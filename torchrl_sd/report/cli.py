@@ -168,12 +168,9 @@ def _reports(args: argparse.Namespace) -> list[Arguments]:
         raise ValueError(f"--page-tables {args.page_tables}: {error}") from error
     first = Path(args.dirs[0])
     out = args.out or (first if first.is_dir() else first.parent) / "report"
-    options = {
-        key: getattr(args, key) for key in "include_unfinished group_by reps seed versus".split()
-    }
-    return [
-        Arguments(args.dirs, out, figures=not args.no_figures, page_tables=page_tables, **options)
-    ]
+    keys = "include_unfinished group_by reps seed versus".split()
+    options = {key: getattr(args, key) for key in keys} | {"page_tables": page_tables}
+    return [Arguments(args.dirs, out, figures=not args.no_figures, **options)]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

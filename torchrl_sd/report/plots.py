@@ -42,14 +42,15 @@ def slug(name: str) -> str:
 def _figure(width: float, height: float) -> Any:
     from matplotlib.figure import Figure
 
-    # a fixed layout (set by _space): constrained layout doubles the drawing time
+    # a fixed layout (set by _save): constrained layout doubles the drawing time
     return Figure(figsize=(width, height), dpi=100)
 
 
-def _space(fig: Any, nrows: int, title: bool = True) -> None:
+def _save(fig: Any, path: Path, nrows: int, title: bool = True) -> None:
     width, height = fig.get_size_inches()
     top, hspace = 1 - (0.6 if title else 0.35) / height, 0.5 if nrows > 1 else 0.2
     fig.subplots_adjust(0.8 / width, 0.5 / height, 1 - 0.15 / width, top, 0.3, hspace)
+    fig.savefig(path)
 
 
 def _colors(labels: list[str]) -> dict[str, Any]:
@@ -148,8 +149,7 @@ def plot_returns(cells: Cells, env: str, path: Path) -> bool:
         ax.set_title(f"{env}: {name} (mean over seeds, 95% band)", fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    _space(fig, 1, title=False)
-    fig.savefig(path)
+    _save(fig, path, 1, title=False)
     return True
 
 
@@ -217,8 +217,7 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
     else:
         axes[0].legend(handles, names, fontsize=7)
     fig.suptitle(f"{env}: diagnostics (mean over seeds, 95% band; n in the legend)", fontsize=10)
-    _space(fig, nrows)
-    fig.savefig(path)
+    _save(fig, path, nrows)
     return True
 
 

@@ -447,22 +447,16 @@ def _range_text(lows: list[float | None], highs: list[float | None]) -> str:
 
 def _pooled_parts(table: pd.DataFrame, reps: int, seed: int) -> list[dict[str, Any]]:
     """The runs of each (env, algo, part) of :func:`dropout_over_training_table` pooled."""
-    parts: dict[tuple, list[dict[str, Any]]] = {}
-    for row in table.to_dict("records"):
-        parts.setdefault((row["env"], row["algo"], row["part"]), []).append(row)
     pooled = []
-    for (env, algo, _), of in parts.items():
+    for (env, algo, _), of in table.groupby(["env", "algo", "part"], sort=False):
 
-        def values(name: str, of: list[dict[str, Any]] = of) -> list[float]:
-            return [r[name] for r in of if r[name] is not None]
+        def values(name: str, of: pd.DataFrame = of) -> list[float]:
+            return [v for v in of[name] if v is not None]
 
-        kept, least = values("kept_fraction_mean"), values("kept_fraction_min")
-        frames = f"{of[0]['frames_from']:,}-{of[0]['frames_to']:,}"
-        dropping = (
-            f"{sum(r['iterations_dropping'] for r in of)} of {sum(r['iterations'] for r in of)}"
-        )
+        kept, least, first = values("kept_fraction_mean"), values("kept_fraction_min"), of.iloc[0]
         pooled.append(
-            {"env": env, "algo": algo, "n": str(len(of)), "frames": frames}
+            {"env": env, "algo": algo, "n": str(len(of))}
+            | {"frames": f"{first['frames_from']:,}-{first['frames_to']:,}"}
             | {
                 header: over_runs_text(
                     values(f"{name}_mean"),
@@ -474,15 +468,14 @@ def _pooled_parts(table: pd.DataFrame, reps: int, seed: int) -> list[dict[str, A
             }
             | {"kept": kept_text(float(np.mean(kept))) if kept else ""}
             | {"least kept": kept_text(min(least)) if least else ""}
-            | {"iterations dropping": dropping}
             | {
-                header: _range_text(
-                    [r[f"ratio_min{s}_min"] for r in of], [r[f"ratio_max{s}_max"] for r in of]
+                "iterations dropping": f"{sum(of['iterations_dropping'])} of {sum(of['iterations'])}"
+            }
+            | {
+                f"kept ratio range{after}": _range_text(
+                    of[f"ratio_min{s}_min"], of[f"ratio_max{s}_max"]
                 )
-                for header, s in (
-                    ("kept ratio range", ""),
-                    ("kept ratio range after the step", "_after"),
-                )
+                for after, s in (("", ""), (" after the step", "_after"))
             }
         )
     return pooled

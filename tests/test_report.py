@@ -165,8 +165,7 @@ def test_results_by_hand_mark_pairs_and_runs_left_out(report: Path):
         assert float(row["std"]) == pytest.approx(statistics.stdev(finals))
         # with 3 seeds each extreme resample (all three the lowest) has probability 1/27 > 2.5%
         assert (float(row["ci_low"]), float(row["ci_high"])) == (min(finals), max(finals))
-    with open(report / "results.csv", newline="") as handle:
-        header = next(csv.reader(handle))
+    header = (report / "results.csv").read_text().splitlines()[0].split(",")
     assert header[:8] == "env algo baseline n_seeds mean std n_failed better_than_baseline".split()
     assert len(read_csv(report / "results.csv")) == 4
     better = [result(report, *cell)["better_than_baseline"] for cell in list(FINAL)[1:]]
@@ -179,19 +178,14 @@ def test_results_by_hand_mark_pairs_and_runs_left_out(report: Path):
     assert result(report, "dog-run", "ppo")["eval_mean"] == ""
     text = (report / "results.md").read_text()
     # columns: env | ppo | sd_ppo; the better one bold; mean [95% interval] (n=seeds, flags)
-    for part in (
+    parts = [
         "| HalfCheetah-v5 | 1133 [1000, 1300] (n=3, 1 unfinished) | **1500** [1400, 1600] (n=3) |",
         "| dog-run | **220.0** [200.0, 240.0] (n=3, 1 failed) | 160.0 [150.0, 170.0] (n=3, 1 failed) |",
-        "last 10 train returns",
-        "95% percentile interval",
-        "## Final evaluation return",
-        "## Runs not counted",
-        "the last row is cut short, dropped",
-        "loss is NaN",
-        "unfinished (no summary.json)",
-        "metrics.csv has no frames/train_return column",
-    ):
-        assert part in text
+    ]
+    parts += ["last 10 train returns", "95% percentile interval", "## Final evaluation return"]
+    parts += ["## Runs not counted", "the last row is cut short, dropped", "loss is NaN"]
+    parts += ["unfinished (no summary.json)", "metrics.csv has no frames/train_return column"]
+    assert not [part for part in parts if part not in text]
     runs = read_csv(report / "runs.csv")
     assert len(runs) == 15 and sum(row["counted"] == "true" for row in runs) == 12
 
@@ -221,6 +215,8 @@ def test_columns_include_unfinished_group_by_and_variants_order(sweep, tmp_path,
 
 
 def test_estimators_by_hand_and_against_rliable():
+    """By hand, rliable's P(X > Y); and each resample given by counts against the statistic of
+    its runs repeated that often (rliable's for the IQM)."""
     from rliable import metrics  # its Mann-Whitney form, one task: (runs, 1) arrays
 
     # IQM, 8 values: drop the lowest 2 and the highest 2, mean of 3, 4, 5, 6
@@ -234,6 +230,18 @@ def test_estimators_by_hand_and_against_rliable():
         stats.aggregate_interval(scores, "mode")
     with pytest.raises(ValueError, match="no task with scores for both"):
         stats.probability_of_improvement({"a": [1.0]}, {"b": [1.0]})
+    direct = {
+        "iqm": lambda tasks: metrics.aggregate_iqm(np.concatenate(tasks)),
+        "mean": lambda tasks: np.concatenate(tasks).mean(),
+        "median": lambda tasks: np.median(np.concatenate(tasks)),
+    }
+    # 7 runs: floor(7/4) = 1 trimmed at each end, where floor(8/4) would be 2
+    strata = [np.array([0.3, 0.1, 0.9, 0.4]), np.array([0.5, 0.2]), np.array([0.7])]
+    counts, _ = stats.resamples(strata, reps=1, seed=0)
+    for name, statistic in stats.AGGREGATE_STATISTICS.items():
+        for row, value in enumerate(statistic(strata, counts)):
+            tasks = [np.repeat(s, c[row]) for s, c in zip(strata, counts, strict=True)]
+            assert value == pytest.approx(direct[name](tasks), abs=1e-12), name
 
 
 def test_resamples_exact_by_hand_and_drawn_seeded_by_the_data(monkeypatch):
@@ -266,26 +274,6 @@ def test_resamples_exact_by_hand_and_drawn_seeded_by_the_data(monkeypatch):
     # the exact case above, by 20,000 draws
     drawn = stats.bootstrap_mean_interval([0.0, 10.0, 0.0, 0.0, 0.0], reps=20000)
     assert [float(v) for v in drawn] == [2.0, 0.0, 6.0]
-
-
-@pytest.mark.parametrize("statistic", list(stats.AGGREGATE_STATISTICS))
-def test_statistics_of_resamples_equal_the_statistic_of_each_resample_written_out(statistic):
-    """Each resample given by counts, against the statistic of its runs repeated that often
-    (rliable's for the IQM)."""
-    from rliable import metrics
-
-    direct = {
-        "iqm": lambda tasks: metrics.aggregate_iqm(np.concatenate(tasks)),
-        "mean": lambda tasks: np.concatenate(tasks).mean(),
-        "median": lambda tasks: np.median(np.concatenate(tasks)),
-    }[statistic]
-    # 7 runs: floor(7/4) = 1 trimmed at each end, where floor(8/4) would be 2
-    strata = [np.array([0.3, 0.1, 0.9, 0.4]), np.array([0.5, 0.2]), np.array([0.7])]
-    counts, _ = stats.resamples(strata, reps=1, seed=0)
-    values = stats.AGGREGATE_STATISTICS[statistic](strata, counts)
-    for row, value in enumerate(values):
-        tasks = [np.repeat(s, c[row]) for s, c in zip(strata, counts, strict=True)]
-        assert value == pytest.approx(direct(tasks), abs=1e-12)
 
 
 def test_aggregates_and_atari_normalisation_by_hand(report: Path, tmp_path: Path):
@@ -356,10 +344,9 @@ def test_page_table_by_hand(tmp_path: Path):
     finals = {("dog-run", "ppo"): [10.0, 20.0, 30.0], ("dog-run", "sd_ppo"): [15.0, 25.0, 35.0]}
     finals |= {("dog-run", "sd_ppo_quantile"): [1000.0 * (k + 1) for k in range(5)]}
     declared = {"name": "t", "rows": {"SD": "sd_ppo", "PPO": "ppo", "Q": "sd_ppo_quantile"}}
-    declared["columns"] = ["algorithm", "n", "final return", "seeds' final returns"]
-    declared["columns"] += [["P(> PPO)", {"*": "ppo"}]]
-    declared["columns"] += [["P(> SD)", {"sd_ppo_quantile": {"dog-run": "sd_ppo"}}]]
-    declared["columns"] += ["kept fraction", ["variance", "surrogate variance"], "mean |r − 1|"]
+    columns = ["algorithm", "n", "final return", "seeds' final returns", ["P(> PPO)", {"*": "ppo"}]]
+    columns += [["P(> SD)", {"sd_ppo_quantile": {"dog-run": "sd_ppo"}}], "kept fraction"]
+    declared["columns"] = columns + [["variance", "surrogate variance"], "mean |r − 1|"]
     (tmp_path / "tables.json").write_text(json.dumps([declared | {"digits": 1}]))
     args = ("--page-tables", str(tmp_path / "tables.json"), "--reps", "50")
     out = report_of(write_runs(tmp_path / "runs", finals), args=args)
@@ -542,13 +529,8 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(
     assert not [report for report in reports if (report / "results.csv").exists()]
 
 
-def report_files(out: Path) -> dict[str, str | bytes]:
-    """Each file of a report: the text of a table, the bytes of a figure."""
-    files = (p for p in out.rglob("*") if p.is_file())
-    return {
-        str(p.relative_to(out)): p.read_bytes() if p.suffix == ".png" else p.read_text()
-        for p in files
-    }
+def report_files(out: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
 
 
 def test_a_report_from_records_equals_the_one_from_runs_and_rebuilds_moved(tmp_path: Path):
@@ -576,7 +558,7 @@ def test_a_report_from_records_equals_the_one_from_runs_and_rebuilds_moved(tmp_p
     out = tree / "results" / "report"
     assert main([str(records), "--out", str(out), *args]) == 0
     from_runs, written = report_files(tmp_path / "from_runs"), report_files(out)
-    assert sorted(from_runs) == sorted(written) and "sd_ppo[delta=0.3]" in written["results.md"]
+    assert sorted(from_runs) == sorted(written) and b"sd_ppo[delta=0.3]" in written["results.md"]
     for name in set(from_runs) - {"runs.csv", "arguments.json"}:  # arguments: the inputs differ
         assert written[name] == from_runs[name], name
     # runs.csv: the same but for the machine and the commit, which only records know
@@ -591,7 +573,7 @@ def test_a_report_from_records_equals_the_one_from_runs_and_rebuilds_moved(tmp_p
     moved = tmp_path / "elsewhere" / "results" / "report"  # the tree copied, the report bare
     shutil.copytree(tree, moved.parents[1], ignore=shutil.ignore_patterns("report"))
     moved.mkdir()
-    (moved / "arguments.json").write_text(written["arguments.json"])
+    (moved / "arguments.json").write_bytes(written["arguments.json"])
     assert main(["rebuild", str(moved)]) == 0 and report_files(moved) == written
 
 

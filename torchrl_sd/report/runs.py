@@ -108,7 +108,7 @@ def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int
             if name in names:
                 raise ValueError(f"{run_dir} and {names[name]} both give the record name {name}")
             names[name] = run_dir
-            files = _read_files(run_dir)
+            files, now = _read_files(run_dir), datetime.datetime.now(datetime.timezone.utc)
             try:
                 summary = json.loads(files[SUMMARY_FILE] or "{}")
             except ValueError:  # a torn summary.json: the archiving machine's description instead
@@ -118,9 +118,7 @@ def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int
                 "files": files,
                 "machine": summary.get("machine") or machine_description(),
                 "git": summary.get("code") or git_commit(run_dir),
-                "archived_at": datetime.datetime.now(datetime.timezone.utc).isoformat(
-                    timespec="seconds"
-                ),
+                "archived_at": now.isoformat(timespec="seconds"),
             }
             data = json.dumps(record, sort_keys=True).encode()
             data = gzip.compress(data, compresslevel=9, mtime=0)
@@ -322,15 +320,12 @@ def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
     run.final_return = final_return(run.metrics["train_return"])
     if run.final_return is None:
         run.problems.append("metrics.csv has no train_return value")
-    logged = run.summary.get("final_return")
-    if (
-        isinstance(logged, int | float)
-        and run.final_return is not None
-        and not math.isclose(logged, run.final_return, rel_tol=1e-6, abs_tol=1e-6)
-    ):
-        run.warnings.append(
-            f"summary.json final_return {logged:g} differs from the report's {run.final_return:g}"
-        )
+    logged, final = run.summary.get("final_return"), run.final_return
+    if isinstance(logged, int | float) and final is not None:
+        if not math.isclose(logged, final, rel_tol=1e-6, abs_tol=1e-6):
+            run.warnings.append(
+                f"summary.json final_return {logged:g} differs from the report's {final:g}"
+            )
     run.final_eval_return = final_eval_return(run.column("eval_return"))
     frames = run.metrics["frames"][np.isfinite(run.metrics["frames"])]
     run.final_frames = float(frames[-1]) if len(frames) else None

@@ -85,13 +85,11 @@ def kept_text(kept: float) -> str:
 
 
 def _csv_value(value: Any) -> str:
-    if value is None:
+    if value is None or isinstance(value, float) and not math.isfinite(value):
         return ""
     if isinstance(value, bool):
         return str(value).lower()
-    if isinstance(value, float):
-        return repr(value) if math.isfinite(value) else ""
-    return str(value)
+    return repr(value) if isinstance(value, float) else str(value)  # a float exactly
 
 
 def write_csv(path: Path, table: pd.DataFrame) -> None:

@@ -177,9 +177,8 @@ def build_cells(
     cells: dict[tuple[str, str], Cell] = {}
     for run in placed:
         baseline = pairs.get(run.label, run.label if run.algo == run.baseline else run.baseline)
-        cell = cells.setdefault(
-            (run.env, run.label), Cell(run.env, run.family, run.label, baseline)
-        )
+        key = (run.env, run.label)
+        cell = cells.setdefault(key, Cell(run.env, run.family, run.label, baseline))
         if run.counted(include_unfinished):
             cell.counted.append(run)
         elif run.status != UNFINISHED:
@@ -205,11 +204,7 @@ def build_cells(
             )
     for cell in cells.values():
         other = cells.get((cell.env, cell.baseline))
-        if (
-            cell.label != cell.baseline
-            and other is not None
-            and None not in (cell.mean, other.mean)
-        ):
+        if cell.label != cell.baseline and other and None not in (cell.mean, other.mean):
             cell.better_than_baseline = cell.mean > other.mean
 
     def env_order(env: str) -> tuple:

@@ -183,8 +183,10 @@ def load_config(text: str | None) -> tuple[dict[str, Any], list[str]]:
     return container, interpolated(container, "")
 
 
-def read_metrics_tolerant(text: str) -> tuple[dict[str, np.ndarray], list[str]]:
+def read_metrics_tolerant(text: str | None) -> tuple[dict[str, np.ndarray], list[str]]:
     """Columns of ``metrics.csv`` as float arrays and warnings (docs/reports.md, "Counted runs")."""
+    if text is None:
+        raise ValueError("metrics.csv missing")
     try:
         rows = list(csv.reader(io.StringIO(text, newline="")))
     except csv.Error as error:
@@ -308,11 +310,8 @@ def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
         if (value := nested_get(run.config, key)) is not None
     ]
     run.label = f"{run.algo}[{','.join(parts)}]" if parts else run.algo
-    if files.get(METRICS_FILE) is None:
-        run.problems.append("metrics.csv missing")
-        return run
     try:
-        run.metrics, warnings = read_metrics_tolerant(files[METRICS_FILE])
+        run.metrics, warnings = read_metrics_tolerant(files.get(METRICS_FILE))
     except ValueError as error:
         run.problems.append(str(error))
         return run

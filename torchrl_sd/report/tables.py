@@ -256,9 +256,10 @@ def _final_returns(row: dict[str, Any]) -> str:
     return over_runs_text(finals, lambda v: thousands(v, row["digits"]), cells.reps, cells.seed)
 
 
-#: The columns of a page table: name -> the text of a row (its cell, diagnostics and digits).
+#: The columns of a page table: name -> the text of a row (its cell, name, diagnostics, digits).
 PAGE_COLUMNS: Spec = {
     "task": lambda r: r["cell"].env,
+    "algorithm": lambda r: r["algorithm"],
     "n": lambda r: str(len(r["cell"].counted)),
     "final return": _final_returns,
     "seeds' final returns": lambda r: "; ".join(
@@ -304,7 +305,7 @@ def check_page_tables(declarations: Any) -> None:
         for column in table["columns"]:
             pair = isinstance(column, list) and len(column) == 2
             key = column if isinstance(column, str) else column[1] if pair else None
-            if not isinstance(key, dict) and key not in (*PAGE_COLUMNS, "algorithm"):
+            if not isinstance(key, dict) and key not in PAGE_COLUMNS:
                 raise ValueError(f"page table {name!r}: unknown column {column!r}")
 
 
@@ -330,9 +331,7 @@ def page_table(cells: Cells, diagnostic: pd.DataFrame, table: dict[str, Any]) ->
     spec: Spec = {}
     for column in table["columns"]:
         header, key = (column, column) if isinstance(column, str) else column
-        if key == "algorithm":
-            spec[header] = lambda r: r["algorithm"]
-        elif isinstance(key, dict):
+        if isinstance(key, dict):
             spec[header] = lambda r, versus=key: _probability_text(cells, r["cell"], versus)
         else:
             spec[header] = PAGE_COLUMNS[key]

@@ -11,7 +11,7 @@ device: auto            # cpu | cuda | auto (cuda when available)
 total_frames: ${env.total_frames}
 num_envs: ${env.num_envs}
 threads: 1              # torch threads per run; a sweep on 2 cores wants 1 per job
-compile: true           # one torch.compile graph per minibatch step: same algorithm, faster (docs/performance.md)
+compile: auto           # true: one torch.compile graph per minibatch step (same algorithm, faster once compiled); auto: only for runs of enough minibatch steps to repay compiling (docs/performance.md)
 collector: fast         # fast (torchrl_sd.training.collectors.SimulatorCollector) | torchrl (TorchRL's Collector): same batches
 dropout_mask: loss      # loss (the loss computes it on each minibatch) | buffer (the replay buffer's SampleDropoutTransform writes it as the minibatch is sampled; PPO and ESPO with dropout): same metrics
 progress: true          # tqdm progress bar (frames, frames/s, recent return)

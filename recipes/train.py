@@ -13,6 +13,13 @@ log, check for non-finite values and checkpoint. Everything reusable lives in ``
 
 from __future__ import annotations
 
+import gc
+
+# The imports below create about 600,000 objects that live as long as the process: collecting
+# while they load would traverse them again and again (torchrl_sd.training.heap)
+_GC_WAS_ENABLED = gc.isenabled()
+gc.disable()
+
 import hashlib
 import math
 import os
@@ -23,7 +30,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import hydra
 import torch
@@ -33,11 +40,11 @@ from torchrl.collectors import Collector
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from torchrl_sd import EarlyStopOnRatioDeviation
 from torchrl_sd.optim import MinibatchStep
 from torchrl_sd.training import recipe_errors
 from torchrl_sd.training.agents import make_agent
 from torchrl_sd.training.builders import (
+    compiles_minibatch_step,
     make_advantage,
     make_loss,
     make_replay_buffer,
@@ -54,6 +61,7 @@ from torchrl_sd.training.checkpoint import (
 from torchrl_sd.training.collectors import SimulatorCollector
 from torchrl_sd.training.envs import make_env
 from torchrl_sd.training.evaluation import Evaluator
+from torchrl_sd.training.heap import FrozenHeap
 from torchrl_sd.training.run_files import (
     CHECKPOINT_FILE,
     METRIC_COLUMNS,
@@ -71,7 +79,19 @@ from torchrl_sd.training.run_files import (
     write_summary,
 )
 from torchrl_sd.training.run_log import RunLog, mujoco_warnings_logged
-from torchrl_sd.training.validation import ConfigError, resolve_device, validate_config
+from torchrl_sd.training.validation import (
+    ConfigError,
+    cxx_compiler_available,
+    resolve_device,
+    validate_config,
+)
+
+if TYPE_CHECKING:
+    from torchrl_sd import EarlyStopOnRatioDeviation
+
+gc.freeze()
+if _GC_WAS_ENABLED:
+    gc.enable()
 
 
 class NonFiniteError(RuntimeError):
@@ -170,11 +190,11 @@ def train(cfg: DictConfig, run_dir: Path, resume: Resume | None = None) -> dict[
     advantage_module = make_advantage(algo, critic)
     is_trpo = algo.family == "trpo"
     optimizer, minibatch_step = make_optimizer(cfg, loss, critic)
-    stopper = (
-        EarlyStopOnRatioDeviation(algo.early_stop_delta, loss_module=loss)
-        if algo.early_stop_delta is not None
-        else None
-    )
+    stopper = None
+    if algo.early_stop_delta is not None:  # ESPO; imported here, as it imports TorchRL's trainers
+        from torchrl_sd import EarlyStopOnRatioDeviation
+
+        stopper = EarlyStopOnRatioDeviation(algo.early_stop_delta, loss_module=loss)
     # dropout_mask=buffer: the buffer's transform writes the mask as each minibatch is sampled
     buffer = make_replay_buffer(algo, loss, dropout_mask=cfg.dropout_mask, device=device)
     stored_keys = minibatch_keys(loss)  # what the minibatch steps read: cheaper samples
@@ -222,96 +242,102 @@ def train(cfg: DictConfig, run_dir: Path, resume: Resume | None = None) -> dict[
     )
     recent_return = math.nan
     started = time.perf_counter() - wall_time
-    for batch in collector if remaining > 0 else ():
-        # -- Algorithm 1, lines 3-6: N frames from the current policy ----------------------
-        iteration += 1
-        frames += batch.numel()
-        if not is_trpo and algo.lr_decay == "linear":
-            for group in optimizer.param_groups:
-                group["lr"] = algo.lr * (1 - (frames - batch.numel()) / cfg.total_frames)
+    first_iteration = iteration + 1
+    with FrozenHeap() as heap:  # the built env, networks and buffers: out of the GC's scans
+        for batch in collector if remaining > 0 else ():
+            # -- Algorithm 1, lines 3-6: N frames from the current policy ----------------------
+            iteration += 1
+            frames += batch.numel()
+            if not is_trpo and algo.lr_decay == "linear":
+                for group in optimizer.param_groups:
+                    group["lr"] = algo.lr * (1 - (frames - batch.numel()) / cfg.total_frames)
 
-        # -- line 7: GAE advantages on the whole batch, with the parameters that collected it
-        with torch.no_grad():
-            advantage_module(batch)
-        flat = batch.reshape(-1)
-        buffer.empty()
-        buffer.extend(flat.select(*stored_keys, strict=False))
+            # -- line 7: GAE advantages on the whole batch, with the parameters that collected it
+            with torch.no_grad():
+                advantage_module(batch)
+            flat = batch.reshape(-1)
+            buffer.empty()
+            buffer.extend(flat.select(*stored_keys, strict=False))
 
-        # -- lines 8-12: K epochs of L-sample minibatches; the loss computes the dropout mask
-        row: dict[str, Any] = {}
-        if is_trpo:
-            # the actor's diagnostics are the update's own (its mask, after its step); the
-            # critic's steps contribute their loss only
-            info = loss.update_actor(flat)
-            outputs = [minibatch_step(buffer.sample()) for _ in range(algo.critic_steps)]
-            averages = {"loss_critic": mean_of(outputs)["loss_critic"]}
-            averages.update(mean_of([info.exclude("sample_dropout_mask")]))
-            if cfg.diagnostics.after_step:
-                row.update({f"{key}_after": averages[key] for key in AFTER_STEP_KEYS})
-        else:
-            outputs, after_step = run_epochs(
-                loss,
-                minibatch_step,
-                buffer.sample,
-                epochs=algo.epochs,
-                minibatches_per_epoch=minibatches_per_epoch,
-                stopper=stopper,
-                after_step=cfg.diagnostics.after_step,
+            # -- lines 8-12: K epochs of L-sample minibatches; the loss computes the dropout mask
+            row: dict[str, Any] = {}
+            if is_trpo:
+                # the actor's diagnostics are the update's own (its mask, after its step); the
+                # critic's steps contribute their loss only
+                info = loss.update_actor(flat)
+                outputs = [minibatch_step(buffer.sample()) for _ in range(algo.critic_steps)]
+                averages = {"loss_critic": mean_of(outputs)["loss_critic"]}
+                averages.update(mean_of([info.exclude("sample_dropout_mask")]))
+                if cfg.diagnostics.after_step:
+                    row.update({f"{key}_after": averages[key] for key in AFTER_STEP_KEYS})
+            else:
+                outputs, after_step = run_epochs(
+                    loss,
+                    minibatch_step,
+                    buffer.sample,
+                    epochs=algo.epochs,
+                    minibatches_per_epoch=minibatches_per_epoch,
+                    stopper=stopper,
+                    after_step=cfg.diagnostics.after_step,
+                )
+                averages = mean_of(outputs)
+                if after_step:
+                    row.update(
+                        {f"{key}_after": value for key, value in mean_of(after_step).items()}
+                    )
+                if stopper is not None:
+                    row["early_stop_step"] = stopper.steps
+            if iteration == first_iteration:
+                heap.freeze()  # what compiling the minibatch step built lives as long as the run
+
+            # -- log, check, checkpoint -----------------------------------------------------
+            check_finite(iteration, averages, loss)
+            done = batch["next", "done"]
+            episode_returns = batch["next", "episode_return"][done]
+            if episode_returns.numel():
+                recent_return = episode_returns.mean().item()
+            averages |= {
+                column: averages[key] for column, key in KEPT_COLUMNS.items() if key in averages
+            }
+            row = {key: averages[key] for key in averages if key in METRIC_COLUMNS} | row
+            row.update(
+                iteration=iteration,
+                frames=frames,
+                wall_time=time.perf_counter() - started,
+                train_return=episode_returns.mean().item() if episode_returns.numel() else None,
+                train_episodes=episode_returns.numel(),
+                learning_rate=optimizer.param_groups[0]["lr"],
+                optimizer_steps=len(outputs),
             )
-            averages = mean_of(outputs)
-            if after_step:
-                row.update({f"{key}_after": value for key, value in mean_of(after_step).items()})
-            if stopper is not None:
-                row["early_stop_step"] = stopper.steps
-
-        # -- log, check, checkpoint ---------------------------------------------------------
-        check_finite(iteration, averages, loss)
-        done = batch["next", "done"]
-        episode_returns = batch["next", "episode_return"][done]
-        if episode_returns.numel():
-            recent_return = episode_returns.mean().item()
-        averages |= {
-            column: averages[key] for column, key in KEPT_COLUMNS.items() if key in averages
-        }
-        row = {key: averages[key] for key in averages if key in METRIC_COLUMNS} | row
-        row.update(
-            iteration=iteration,
-            frames=frames,
-            wall_time=time.perf_counter() - started,
-            train_return=episode_returns.mean().item() if episode_returns.numel() else None,
-            train_episodes=episode_returns.numel(),
-            learning_rate=optimizer.param_groups[0]["lr"],
-            optimizer_steps=len(outputs),
-        )
-        if evaluator is not None and (
-            frames // cfg.eval.interval_frames
-            > (frames - batch.numel()) // cfg.eval.interval_frames
-            or frames >= final_frames
-        ):
-            row["eval_return"] = evaluate(evaluator, cfg, actor, env, iteration)
-        metrics.write(row)
-        for key, value in row.items():
-            if value is not None and key not in ("iteration", "frames"):
-                logger.log_scalar(key, value, step=frames)
-        if iteration % cfg.checkpoint.interval_iterations == 0 or frames >= final_frames:
-            save_checkpoint(
-                {
-                    "identity": identity,
-                    "iteration": iteration,
-                    "frames": frames,
-                    "wall_time": row["wall_time"],
-                    "metrics_sha256": metrics.sha256(),
-                    "loss": loss.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "env": arrays_to_tensors(env.get_state()),
-                    "torch_rng": torch.get_rng_state(),
-                },
-                checkpoint_path,
+            if evaluator is not None and (
+                frames // cfg.eval.interval_frames
+                > (frames - batch.numel()) // cfg.eval.interval_frames
+                or frames >= final_frames
+            ):
+                row["eval_return"] = evaluate(evaluator, cfg, actor, env, iteration)
+            metrics.write(row)
+            for key, value in row.items():
+                if value is not None and key not in ("iteration", "frames"):
+                    logger.log_scalar(key, value, step=frames)
+            if iteration % cfg.checkpoint.interval_iterations == 0 or frames >= final_frames:
+                save_checkpoint(
+                    {
+                        "identity": identity,
+                        "iteration": iteration,
+                        "frames": frames,
+                        "wall_time": row["wall_time"],
+                        "metrics_sha256": metrics.sha256(),
+                        "loss": loss.state_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        "env": arrays_to_tensors(env.get_state()),
+                        "torch_rng": torch.get_rng_state(),
+                    },
+                    checkpoint_path,
+                )
+            progress.update(batch.numel())
+            progress.set_postfix(
+                {"frames/s": f"{frames / row['wall_time']:.0f}", "return": f"{recent_return:.1f}"}
             )
-        progress.update(batch.numel())
-        progress.set_postfix(
-            {"frames/s": f"{frames / row['wall_time']:.0f}", "return": f"{recent_return:.1f}"}
-        )
     progress.close()
     logger.close()  # TensorBoard flushes every 2 minutes, a W&B run writes its file at finish
     collector.shutdown()
@@ -355,14 +381,15 @@ def make_optimizer(cfg: DictConfig, loss: Any, critic: Any) -> tuple[Any, Miniba
     parameters only. PPO and ESPO: Adam on every parameter of the loss.
     """
     algo = cfg.algo
+    compile_step = compiles_minibatch_step(cfg, compiler_available=cxx_compiler_available(cfg))
     if algo.family == "trpo":
         optimizer = torch.optim.Adam(critic.parameters(), lr=algo.critic_lr, fused=True)
         return optimizer, MinibatchStep(
-            loss, optimizer, loss_keys=("loss_critic",), compile=cfg.compile
+            loss, optimizer, loss_keys=("loss_critic",), compile=compile_step
         )
     optimizer = torch.optim.Adam(loss.parameters(), lr=algo.lr, eps=algo.adam_eps, fused=True)
     return optimizer, MinibatchStep(
-        loss, optimizer, max_grad_norm=algo.max_grad_norm, compile=cfg.compile
+        loss, optimizer, max_grad_norm=algo.max_grad_norm, compile=compile_step
     )
 
 

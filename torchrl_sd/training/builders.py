@@ -29,6 +29,36 @@ from torchrl_sd.objectives.ppo import SDClipPPOLoss
 from torchrl_sd.objectives.trpo import SDTRPOLoss
 from torchrl_sd.transforms import SampleDropoutTransform
 
+#: The minibatch steps a run must plan for ``compile=auto`` to compile them: compiling costs
+#: about as much as this many eager steps lose to compiled ones with torch's cache warm (about
+#: 2,500 at minibatch 512 and 3,000 at minibatch 64, docs/performance.md), and about three
+#: times as many with it cold.
+COMPILE_BREAK_EVEN_STEPS = 2500
+
+
+def planned_minibatch_steps(cfg: Any) -> int:
+    """The Adam minibatch steps a run of ``cfg`` takes at most, over all its iterations.
+
+    PPO and ESPO: ``epochs * frames_per_batch / minibatch_size`` an iteration (ESPO's early stop
+    may take fewer); TRPO: ``critic_steps`` (its natural-gradient step is not compiled). The
+    iterations are the whole batches of ``total_frames``, the recipe's budget, so a resumed run
+    plans as it did when it started.
+    """
+    algo = cfg.algo
+    iterations = cfg.total_frames // algo.frames_per_batch
+    if algo.family == "trpo":
+        return iterations * algo.critic_steps
+    return iterations * algo.epochs * (algo.frames_per_batch // algo.minibatch_size)
+
+
+def compiles_minibatch_step(cfg: Any, *, compiler_available: bool = True) -> bool:
+    """Whether the recipe compiles its minibatch step: ``cfg.compile``, or for ``"auto"``
+    whether the run plans :data:`COMPILE_BREAK_EVEN_STEPS` steps or more (and, with
+    ``compiler_available=False``, no C++ compiler for the CPU backend: never)."""
+    if cfg.compile != "auto":
+        return bool(cfg.compile)
+    return compiler_available and planned_minibatch_steps(cfg) >= COMPILE_BREAK_EVEN_STEPS
+
 
 def make_dropout_threshold(dropout: Any, fixed: float | None) -> float | DropoutCriterion | None:
     """The ``delta`` (PPO, ESPO) or ``rho`` (TRPO) of a loss from ``algo.dropout``.

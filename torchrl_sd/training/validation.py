@@ -187,6 +187,12 @@ def _cxx_compiler() -> str | None:
     return next((path for c in candidates if c and (path := shutil.which(c))), None)
 
 
+def cxx_compiler_available(cfg: Any) -> bool:
+    """Whether ``torch.compile`` can build kernels for ``cfg.device``: a C++ compiler on the
+    CPU (the CUDA backend needs none)."""
+    return resolve_device(cfg.device).type != "cpu" or _cxx_compiler() is not None
+
+
 def resolve_device(name: str) -> torch.device:
     """``"auto"`` is CUDA when available, else the CPU."""
     if name not in DEVICES:
@@ -257,8 +263,9 @@ def _validate(cfg: Any) -> None:
         check_choice("algo.dropout.side", dropout.side, SIDES)
         check_choice("algo.lr_decay", algo.lr_decay, ("linear", "none"))
     check_choice("algo.dropout.on_empty", dropout.on_empty, ON_EMPTY)
-    check_bool("compile", cfg.compile)
-    if cfg.compile and resolve_device(cfg.device).type == "cpu" and not _cxx_compiler():
+    if not (isinstance(cfg.compile, bool) or cfg.compile == "auto"):
+        raise ConfigError(f"compile must be true, false or auto, got {cfg.compile!r}.")
+    if cfg.compile is True and not cxx_compiler_available(cfg):
         raise ConfigError(
             "compile=true on the CPU needs a C++ compiler (g++, clang++ or $CXX) for "
             "torch.compile; install one or set compile=false."

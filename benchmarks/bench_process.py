@@ -5,8 +5,9 @@
     python benchmarks/bench_process.py --smoke                 # seconds, for CI (compile=false)
 
 What a user waits for: ``python recipes/train.py env=halfcheetah algo=sd_ppo`` (1 env, 2,048
-frames a batch, minibatch 512, 10 epochs, ``compile=true``, evaluation on, checkpoints, the CSV
-logger, as configured in ``conf/``) against ``benchmarks/single_file_ppo.py`` with the same
+frames a batch, minibatch 512, 10 epochs, ``compile=auto``, evaluation on, checkpoints, the CSV
+logger, as configured in ``conf/``; ``auto`` compiles from 2,500 planned minibatch steps on, so the
+102,400-frame runs train eagerly and the 1M-frame one compiles) against ``benchmarks/single_file_ppo.py`` with the same
 settings and ``--delta 1.0 --no-clip-action`` (see ``bench_end_to_end.py``), each a fresh Python
 process timed from its start to its exit: imports, building, compiling and the final summary
 included. Runs alternate, one torch thread each; the table gives medians and the ratio of median

@@ -31,8 +31,8 @@ from torchrl_sd.transforms import SampleDropoutTransform
 
 #: The minibatch steps a run must plan for ``compile=auto`` to compile them: compiling costs
 #: about as much as this many eager steps lose to compiled ones with torch's cache warm (about
-#: 2,500 at minibatch 512 and 3,000 at minibatch 64, docs/performance.md), and about three
-#: times as many with it cold.
+#: 2,500 at minibatch 512 and 3,300 at minibatch 64, docs/performance.md), about five times as
+#: many with it empty.
 COMPILE_BREAK_EVEN_STEPS = 2500
 
 

@@ -49,6 +49,7 @@ from torchrl_sd.training.builders import (
     make_loss,
     make_replay_buffer,
     minibatch_keys,
+    start_vector_isa_probe,
 )
 from torchrl_sd.training.checkpoint import (
     arrays_to_tensors,
@@ -179,6 +180,10 @@ def train(cfg: DictConfig, run_dir: Path, resume: Resume | None = None) -> dict[
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
+    if device.type == "cpu" and compiles_minibatch_step(
+        cfg, compiler_available=cxx_compiler_available(cfg)
+    ):
+        start_vector_isa_probe()  # overlaps with what follows, until the step is compiled
 
     with mujoco_warnings_logged():
         env = make_env(

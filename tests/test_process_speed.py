@@ -18,6 +18,7 @@ from torchrl_sd.training.builders import (
     COMPILE_BREAK_EVEN_STEPS,
     compiles_minibatch_step,
     planned_minibatch_steps,
+    start_vector_isa_probe,
 )
 from torchrl_sd.training.heap import FrozenHeap
 from torchrl_sd.training.validation import ConfigError, validate_config
@@ -133,3 +134,34 @@ def test_the_recipe_imports_with_the_gc_on_afterwards_and_its_imports_frozen():
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout.split("\n")[-2] == "True True []"
+
+
+def test_the_vector_isa_probe_runs_in_its_thread():
+    from torch._inductor.cpu_vec_isa import valid_vec_isa_list
+
+    valid_vec_isa_list.cache_clear()
+    thread = start_vector_isa_probe()
+    assert thread.daemon
+    thread.join(timeout=300)
+    # the probe's answer is cached for Inductor to find: computed once, in that thread
+    assert valid_vec_isa_list.cache_info().currsize == 1
+
+
+class ProbeStarted(Exception):
+    pass
+
+
+def test_training_starts_the_probe_only_when_it_compiles_on_the_cpu(monkeypatch, tmp_path):
+    recipe = load_recipe()
+
+    def probe():
+        raise ProbeStarted
+
+    monkeypatch.setattr(recipe, "start_vector_isa_probe", probe)
+    compiled = compose_config("env=hopper", "device=cpu", "compile=true", "progress=false")
+    with pytest.raises(ProbeStarted):
+        train_in_process(compiled, tmp_path / "compiled")
+    # compile=auto on one batch trains eagerly: no probe
+    eager = compose_config("env=hopper", "device=cpu", "total_frames=2048", "progress=false")
+    eager.eval.interval_frames = 0
+    train_in_process(eager, tmp_path / "eager")

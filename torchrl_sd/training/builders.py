@@ -8,6 +8,7 @@ pipeline; check the configuration first with
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import torch
@@ -49,6 +50,23 @@ def planned_minibatch_steps(cfg: Any) -> int:
     if algo.family == "trpo":
         return iterations * algo.critic_steps
     return iterations * algo.epochs * (algo.frames_per_batch // algo.minibatch_size)
+
+
+def start_vector_isa_probe() -> threading.Thread:
+    """Run Inductor's probe of the CPU's vector instructions in a background thread, now.
+
+    Before its first CPU kernel each process probes which vector instruction sets build and
+    load, one child process per candidate (about 1.3 s on an idle 2-core machine,
+    docs/performance.md). The probe waits on those children without the GIL, so started before
+    the env is built it overlaps with building, the first collection and Dynamo's tracing of the
+    step; Inductor then finds the answer in the probe's cache. The answer is the same whichever
+    thread computes it (a thread that asks before this one has finished probes again).
+    """
+    from torch._inductor.cpu_vec_isa import valid_vec_isa_list
+
+    thread = threading.Thread(target=valid_vec_isa_list, name="vector-isa-probe", daemon=True)
+    thread.start()
+    return thread
 
 
 def compiles_minibatch_step(cfg: Any, *, compiler_available: bool = True) -> bool:

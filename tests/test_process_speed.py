@@ -158,10 +158,12 @@ def test_training_starts_the_probe_only_when_it_compiles_on_the_cpu(monkeypatch,
         raise ProbeStarted
 
     monkeypatch.setattr(recipe, "start_vector_isa_probe", probe)
-    compiled = compose_config("env=hopper", "device=cpu", "compile=true", "progress=false")
+    overrides = ("env=hopper", "device=cpu", "total_frames=2048", "progress=false")
+    compiled = compose_config(*overrides, "compile=true")
+    compiled.eval.interval_frames = 0
     with pytest.raises(ProbeStarted):
         train_in_process(compiled, tmp_path / "compiled")
     # compile=auto on one batch trains eagerly: no probe
-    eager = compose_config("env=hopper", "device=cpu", "total_frames=2048", "progress=false")
+    eager = compose_config(*overrides)
     eager.eval.interval_frames = 0
     train_in_process(eager, tmp_path / "eager")

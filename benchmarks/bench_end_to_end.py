@@ -9,9 +9,9 @@ minibatch 512) it trains SD-PPO (delta 1.0) on HalfCheetah-v5 for ``--frames`` f
 
 * ``recipe``: the recipe's own ``train`` function (``recipes/train.py``, its configuration composed
   by Hydra from ``conf/`` with ``algo=sd_ppo env=halfcheetah``; metrics file, logger and
-  checkpoints included, evaluation off, ``compile=true`` as by default; ``recipe-eager`` with
-  ``compile=false``), with its collector wrapped in a timer so that collection and update are
-  measured apart;
+  checkpoints included, evaluation off, ``compile=true``, as the default ``auto`` has long
+  runs; ``recipe-eager`` with ``compile=false``), with its collector wrapped in a timer so that
+  collection and update are measured apart;
 * ``single-file``: ``benchmarks/single_file_ppo.py`` with the same hyperparameters, networks,
   environments, frames and gradient steps, and ``--no-clip-action``: the recipe leaves the action
   bounds to the simulator, and HalfCheetah's control cost is computed on the action it is given,

@@ -265,6 +265,8 @@ def train(cfg: DictConfig, run_dir: Path, resume: Resume | None = None) -> dict[
             buffer.extend(flat.select(*stored_keys, strict=False))
 
             # -- lines 8-12: K epochs of L-sample minibatches; the loss computes the dropout mask
+            if iteration == first_iteration:
+                heap.pause()  # compiling the step: long-lived objects, little garbage
             row: dict[str, Any] = {}
             if is_trpo:
                 # the actor's diagnostics are the update's own (its mask, after its step); the

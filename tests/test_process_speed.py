@@ -99,13 +99,23 @@ def test_a_bad_compile_value_names_the_choices():
 
 def test_frozen_heap_freezes_on_entry_and_on_demand_and_unfreezes_on_exit():
     before = [[] for _ in range(1000)]
-    with pytest.raises(RuntimeError), FrozenHeap() as heap:
+    with FrozenHeap() as heap:
         on_entry = gc.get_freeze_count()
         assert on_entry >= len(before)
+        heap.pause()
+        assert not gc.isenabled()
         after = [[] for _ in range(1000)]
         heap.freeze()
+        assert gc.isenabled()
         assert gc.get_freeze_count() >= on_entry + len(after)
-        raise RuntimeError("a failed run unfreezes too")
+    assert gc.get_freeze_count() == 0
+
+
+def test_a_failure_while_paused_unfreezes_and_collects_again():
+    with pytest.raises(RuntimeError), FrozenHeap() as heap:
+        heap.pause()
+        raise RuntimeError("compiling failed")
+    assert gc.isenabled()
     assert gc.get_freeze_count() == 0
 
 
@@ -115,6 +125,7 @@ def test_training_hands_every_frozen_object_back(tmp_path):
     gc.freeze()
     train_in_process(cfg, tmp_path / "run")
     assert gc.get_freeze_count() == 0
+    assert gc.isenabled()
 
 
 def test_the_recipe_imports_with_the_gc_on_afterwards_and_its_imports_frozen():

@@ -19,28 +19,41 @@ from types import TracebackType
 class FrozenHeap:
     """Freeze the objects alive on entry (and at each :meth:`freeze`); unfreeze them on exit.
 
-    The exit hands every frozen object back to the collector, so a sweep worker running job
-    after job does not keep the cyclic garbage of the jobs it has finished.
+    :meth:`pause` stops collections until the next :meth:`freeze`, for a phase that allocates
+    mostly long-lived objects (compiling the minibatch step: its cyclic garbage is a few MiB,
+    against a second of collections). The exit hands every frozen object back to the collector,
+    and collections back on if they were, so a sweep worker running job after job does not keep
+    the cyclic garbage of the jobs it has finished.
 
     Examples:
         >>> import gc
         >>> with FrozenHeap() as heap:
         ...     frozen_on_entry = gc.get_freeze_count()
+        ...     heap.pause()
         ...     kept = [[] for _ in range(1000)]
+        ...     paused = not gc.isenabled()
         ...     heap.freeze()
-        ...     gc.get_freeze_count() >= frozen_on_entry + 1000
-        True
-        >>> gc.get_freeze_count()
-        0
+        ...     paused, gc.isenabled(), gc.get_freeze_count() >= frozen_on_entry + 1000
+        (True, True, True)
+        >>> gc.get_freeze_count(), gc.isenabled()
+        (0, True)
     """
 
     def __enter__(self) -> FrozenHeap:
+        self._collecting = gc.isenabled()
         gc.freeze()
         return self
 
+    def pause(self) -> None:
+        """Collect nothing until :meth:`freeze`."""
+        gc.disable()
+
     def freeze(self) -> None:
-        """Freeze what has been allocated since (after compiling the step, for instance)."""
+        """Freeze what has been allocated since (after compiling the step, for instance), and
+        collect again after a :meth:`pause`."""
         gc.freeze()
+        if self._collecting:
+            gc.enable()
 
     def __exit__(
         self,
@@ -49,3 +62,5 @@ class FrozenHeap:
         traceback: TracebackType | None,
     ) -> None:
         gc.unfreeze()
+        if self._collecting:
+            gc.enable()

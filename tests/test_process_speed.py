@@ -178,3 +178,19 @@ def test_training_starts_the_probe_only_when_it_compiles_on_the_cpu(monkeypatch,
     eager = compose_config(*overrides)
     eager.eval.interval_frames = 0
     train_in_process(eager, tmp_path / "eager")
+
+
+def test_the_first_iteration_updates_without_collections_and_the_next_with(monkeypatch, tmp_path):
+    recipe = load_recipe()
+    run_epochs, collecting = recipe.run_epochs, []
+
+    def recorded(*args, **kwargs):
+        collecting.append(gc.isenabled())
+        return run_epochs(*args, **kwargs)
+
+    monkeypatch.setattr(recipe, "run_epochs", recorded)
+    cfg = compose_config("env=hopper", "compile=false", "total_frames=4096", "progress=false")
+    cfg.eval.interval_frames = 0
+    train_in_process(cfg, tmp_path / "run")
+    assert collecting == [False, True]
+    assert gc.isenabled()

@@ -95,10 +95,15 @@ def masked_standardize(
         eps = torch.finfo(torch.float).resolution
     excluded = {dim % x.ndim for dim in exclude_dims}
     dims = [dim for dim in range(x.ndim) if dim not in excluded]
-    weight = torch.ones_like(x) if mask is None else mask.expand_as(x).to(x.dtype)
-    count = weight.sum(dims, keepdim=True)
-    mean = torch.where(weight.bool(), x, 0).sum(dims, keepdim=True) / count.clamp_min(1)
-    squared = torch.where(weight.bool(), (x - mean).pow(2), 0).sum(dims, keepdim=True)
+    if mask is None:
+        count = torch.ones_like(x).sum(dims, keepdim=True)
+        mean = x.sum(dims, keepdim=True) / count.clamp_min(1)
+        squared = (x - mean).pow(2).sum(dims, keepdim=True)
+    else:
+        selected = mask.expand_as(x).bool()
+        count = selected.to(x.dtype).sum(dims, keepdim=True)
+        mean = torch.where(selected, x, 0).sum(dims, keepdim=True) / count.clamp_min(1)
+        squared = torch.where(selected, (x - mean).pow(2), 0).sum(dims, keepdim=True)
     std = (squared / (count - 1).clamp_min(1)).sqrt()
     return (x - mean) / std.clamp_min(eps)
 
@@ -172,11 +177,12 @@ def masked_surrogate_terms(
 
 
 def effective_sample_size(
-    log_weight: torch.Tensor, mask: torch.Tensor | None = None
+    log_weight: torch.Tensor, mask: torch.Tensor | None = None, *, count: torch.Tensor | None = None
 ) -> torch.Tensor:
     """Normalised effective sample size ``(sum w)^2 / (n * sum w^2)`` of the kept importance weights.
 
-    0 when no weight is kept.
+    0 when no weight is kept. ``count`` is ``n``, :func:`mask_count` of ``mask``, from a caller
+    that has it already.
 
     Examples:
         >>> import torch
@@ -187,7 +193,8 @@ def effective_sample_size(
     ess = (2 * log_w.logsumexp(0) - (2 * log_w).logsumexp(0)).exp()
     if mask is None and log_w.numel() > 0:
         return ess / log_w.numel()
-    count = mask_count(log_weight, mask)
+    if count is None:
+        count = mask_count(log_weight, mask)
     return torch.where(count > 0, ess / count.clamp_min(1), torch.zeros_like(ess))
 
 
@@ -230,6 +237,7 @@ def dropout_diagnostics(
     surrogate: torch.Tensor | None = None,
     ratio: torch.Tensor | None = None,
     ess: torch.Tensor | None = None,
+    kept_means: dict[str, torch.Tensor] | None = None,
 ) -> dict[str, torch.Tensor]:
     """The per-step diagnostics of sample dropout, in a few fused reductions.
 
@@ -245,8 +253,9 @@ def dropout_diagnostics(
     * the mean over valid samples of each entry of ``over_valid``, and over kept samples of each
       entry of ``over_kept``, under its own name.
 
-    ``ratio`` (``exp(log_ratio)``) and ``ess`` (the ``ESS`` above) are passed by a caller that
-    has them already.
+    ``ratio`` (``exp(log_ratio)``), ``ess`` (the ``ESS`` above) and ``kept_means`` (means over
+    the kept samples, output under their names as those of ``over_kept`` are) are passed by a
+    caller that has them already.
 
     Examples:
         >>> import torch
@@ -278,12 +287,12 @@ def dropout_diagnostics(
     if surrogate is not None:
         kept_values += [surrogate, surrogate * surrogate]
     kept_count = ratio.numel() if kept is None else mask_count(ratio, kept)
-    kept_means = None
+    kept_sample_means = None
     if kept_values:
         kept_sums = _select(
             torch.stack(kept_values, -1), None if kept is None else kept.unsqueeze(-1)
         )
-        kept_means = kept_sums.flatten(0, -2).sum(0) / _at_least_one(kept_count)
+        kept_sample_means = kept_sums.flatten(0, -2).sum(0) / _at_least_one(kept_count)
     if kept is None:
         ratio_min, ratio_max = torch.aminmax(ratio)
         kept_fraction = ratio.new_ones(())
@@ -298,10 +307,13 @@ def dropout_diagnostics(
         **{name: valid_means[2 + i] for i, name in enumerate(valid_names[2:])},
         "ratio_max": ratio_max,
         "ratio_min": ratio_min,
-        "ESS": effective_sample_size(log_ratio, kept) if ess is None else ess,
-        **{name: kept_means[i] for i, name in enumerate(kept_names)},
+        "ESS": ess
+        if ess is not None
+        else effective_sample_size(log_ratio, kept, count=None if kept is None else kept_count),
+        **{name: kept_sample_means[i] for i, name in enumerate(kept_names)},
+        **(kept_means or {}),
     }
     if surrogate is not None:
-        mean, mean_square = kept_means[-2], kept_means[-1]
+        mean, mean_square = kept_sample_means[-2], kept_sample_means[-1]
         out["surrogate_variance"] = (mean_square - mean * mean).clamp_min(0)
     return out

@@ -425,18 +425,22 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         reduction: str | None = None,
         weights: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """TorchRL's reduction; per sample when TorchRL's forward reduces a term under dropout.
+        """TorchRL's reduction; per sample when :meth:`forward` reduces the terms itself.
 
         TorchRL's forward reduces every ``loss_*`` term over the same samples; under dropout the
         objective (and the critic with ``critic_dropout``) is averaged over the kept samples and
-        the rest over the valid ones, so :meth:`forward` reduces each term itself.
+        the rest over the valid ones, so :meth:`forward` reduces each term itself. Without
+        dropout it does so too when the diagnostics read the per-sample objective (minus the
+        surrogate), with TorchRL's own reduction.
         """
+        record = self._forward_record
         deferred = (
-            tensordict is not None
+            record is not None
+            and record.get("per_sample_losses", False)
+            and tensordict is not None
             and mask is None
             and reduction is None
             and weights is None
-            and tensordict.get(_KEPT, default=None) is not None
         )
         if deferred:
             return loss
@@ -503,6 +507,7 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         surrogate: torch.Tensor | None,
         clip_bounds: tuple[torch.Tensor, torch.Tensor] | None,
         kept_ess: torch.Tensor | None,
+        kept_clip_fraction: torch.Tensor | None,
     ) -> dict[str, torch.Tensor]:
         """TorchRL's statistics of ``torchrl_keys`` and, with ``diagnostics``, those of sample dropout.
 
@@ -512,17 +517,21 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         log-ratios ``[B, T, 1]``), the ratio's extremes and mean over every entry. The
         diagnostics are every statistic of :data:`DIAGNOSTIC_KEYS` (and ``kept_clip_fraction``),
         aliases included, with ``surrogate`` the per-sample surrogate over the samples in use
-        and ``kept_ess`` the kept samples' ESS where TorchRL's forward computed it already.
-        The ratio and the clipped samples are computed once for both.
+        and ``kept_ess`` and ``kept_clip_fraction`` the kept samples' where TorchRL's forward
+        computed them already. The ratio and the clipped samples are computed once for both.
         """
         log_behaviour_weight = log_weight if log_is_weight is None else log_weight + log_is_weight
         ratio = log_behaviour_weight.exp()
         clipped = None
-        if clip_bounds is not None and (self.diagnostics or "clip_fraction" in torchrl_keys):
+        diagnostics_clip = self.diagnostics and kept_clip_fraction is None
+        if clip_bounds is not None and (diagnostics_clip or "clip_fraction" in torchrl_keys):
             clipped = (log_weight.clamp(*clip_bounds) != log_weight).to(log_weight.dtype)
         statistics = {}
         if self.diagnostics:
-            over_kept = {} if clipped is None else {KEPT_CLIP_FRACTION: clipped}
+            over_kept = (
+                {KEPT_CLIP_FRACTION: clipped} if diagnostics_clip and clipped is not None else {}
+            )
+            given = {} if kept_clip_fraction is None else {KEPT_CLIP_FRACTION: kept_clip_fraction}
             diagnostics = dropout_diagnostics(
                 log_behaviour_weight,
                 valid,
@@ -531,6 +540,7 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
                 surrogate=surrogate,
                 ratio=ratio,
                 ess=kept_ess,
+                kept_means=given,
             )
             statistics.update(loss_diagnostics(diagnostics))
         if "ESS" in torchrl_keys:
@@ -635,10 +645,22 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         try:
             if self.dropout_threshold is None:
                 kept = None
+                # the diagnostics' clipped surrogate is minus TorchRL's per-sample objective:
+                # its reductions are deferred, then made as TorchRL makes them (the unclipped
+                # surrogate, two operations, is cheaper to compute again)
+                per_sample = (
+                    self.diagnostics
+                    and self._objective_is_surrogate
+                    and self.reduction != "none"
+                    and self._clip_bounds_or_none() is not None
+                )
+                record["per_sample_losses"] = per_sample
                 td_out = self._parent_forward(tensordict, None)
                 log_weight, kl_approx = record["log_weight"], record["kl_approx"]
                 log_is_weight = record["log_is_weight"]
                 valid = self._validity_mask(tensordict, log_weight)
+                if per_sample:
+                    self._reduce_deferred(td_out, tensordict, log_weight)
             else:
                 log_weight, kl_approx, log_is_weight = self._actor_pass(
                     tensordict, advantage.shape[:-1]
@@ -661,12 +683,16 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         if not self.diagnostics and not torchrl_keys:
             return td_out
         clip_bounds = self._clip_bounds_or_none()
-        surrogate = kept_ess = None
+        surrogate = kept_ess = kept_clip_fraction = None
         if self.diagnostics:
-            if kept is None and valid is None and log_weight.numel() == log_weight.shape[0]:
-                # every sample kept, one log-ratio per sample: TorchRL's ESS (its forward's,
-                # when it has one) is the kept samples', by the same operations
-                kept_ess = td_out.get("ESS", default=None)
+            if kept is None and valid is None:
+                # every sample kept: TorchRL's clipped fraction is the kept samples' (a count
+                # over every entry, exact); with one log-ratio per sample, TorchRL's ESS (its
+                # forward's, when it has one) is the kept samples', by the same operations
+                if clip_bounds is not None:
+                    kept_clip_fraction = td_out.get("clip_fraction", default=None)
+                if log_weight.numel() == log_weight.shape[0]:
+                    kept_ess = td_out.get("ESS", default=None)
             surrogate = record.get("surrogate")
             if surrogate is None:
                 used_advantage = record.get("advantage")
@@ -689,9 +715,25 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
                 surrogate=surrogate,
                 clip_bounds=clip_bounds,
                 kept_ess=kept_ess,
+                kept_clip_fraction=kept_clip_fraction,
             )
         )
         return td_out
+
+    def _reduce_deferred(
+        self, td_out: TensorDictBase, tensordict: TensorDictBase, log_weight: torch.Tensor
+    ) -> None:
+        """TorchRL's reduction of each per-sample ``loss_*`` term; the objective's surrogate recorded.
+
+        TorchRL's forward squeezes the last dimension of each term after its reduction; for the
+        ``"mean"`` and ``"sum"`` reductions deferred here, that of the per-sample term (already
+        done) gives the same scalar.
+        """
+        loss_objective = td_out["loss_objective"]
+        if loss_objective.numel() == log_weight.numel():
+            self._forward_record["surrogate"] = -loss_objective.detach().reshape(log_weight.shape)
+        for key in [key for key in td_out.keys() if key.startswith("loss_")]:
+            td_out.set(key, super()._reduce_loss(td_out[key], tensordict))
 
     def _dropout_forward(
         self, tensordict: TensorDictBase, kept: torch.Tensor | None
@@ -700,6 +742,7 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         if kept is None:
             return self._parent_forward(tensordict, kept)
         tensordict.set(_KEPT, kept)
+        self._forward_record["per_sample_losses"] = True
         td_out = self._parent_forward(tensordict, kept)
         loss_objective = td_out["loss_objective"]
         if (

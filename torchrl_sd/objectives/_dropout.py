@@ -641,6 +641,8 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         # :meth:`_log_weight` and :meth:`_maybe_normalize_advantage`): the parent runs on a copy
         # of the input that this forward cannot read back
         record: dict[str, Any] = {}
+        # once: TorchRL's ``_clip_bounds`` is a property that computes its two logarithms anew
+        clip_bounds = self._clip_bounds_or_none()
         self._forward_record = record
         try:
             if self.dropout_threshold is None:
@@ -652,7 +654,7 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
                     self.diagnostics
                     and self._objective_is_surrogate
                     and self.reduction != "none"
-                    and self._clip_bounds_or_none() is not None
+                    and clip_bounds is not None
                 )
                 record["per_sample_losses"] = per_sample
                 td_out = self._parent_forward(tensordict, None)
@@ -682,7 +684,6 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         ]
         if not self.diagnostics and not torchrl_keys:
             return td_out
-        clip_bounds = self._clip_bounds_or_none()
         surrogate = kept_ess = kept_clip_fraction = None
         if self.diagnostics:
             if kept is None and valid is None:

@@ -673,13 +673,14 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         finally:
             self._forward_record = None
 
-        # the parent saw the dropped samples' log-ratio at 0: TorchRL's statistics are set again
-        # from the actor's pass; without dropout the parent's own values stand, and only those
-        # it lacks are computed
+        # the parent saw the dropped samples' log-ratio at 0: TorchRL's statistics of the ratio
+        # are set again from the actor's pass (its ``kl_approx`` stands: :meth:`_log_weight`
+        # hands it the pass's own, unmasked); without dropout the parent's own values stand,
+        # and only those it lacks are computed
         torchrl_keys = [
             key
             for key in TORCHRL_STATISTIC_KEYS
-            if (kept is not None and key in td_out.keys())
+            if (kept is not None and key in td_out.keys() and key != "kl_approx")
             or (self.diagnostics and key in ADDED_STATISTIC_KEYS and key not in td_out.keys())
         ]
         if not self.diagnostics and not torchrl_keys:

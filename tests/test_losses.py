@@ -711,7 +711,10 @@ def test_without_diagnostics_dropout_keeps_its_losses_and_torchrl_statistics():
     clipped = (r < 1 - EPS) | (r > 1 + EPS)
     torch.testing.assert_close(out["clip_fraction"], clipped.float().mean())
     torch.testing.assert_close(out["max_ratio"], r.max())
+    torch.testing.assert_close(out["mean_ratio"], r.mean())
     torch.testing.assert_close(out["ESS"], r.sum() ** 2 / (r.numel() * (r**2).sum()))
+    # TorchRL's estimate E[log pi_old - log pi], every sample's (not recomputed under dropout)
+    torch.testing.assert_close(out["kl_approx"], (-r.log()).mean())
 
 
 @pytest.mark.parametrize("loss_class", [SDClipPPOLoss, SDESPOLoss])

@@ -598,7 +598,7 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
     def _actor_pass(
         self, tensordict: TensorDictBase, adv_shape: torch.Size
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """The actor's one pass of the forward: the detached log-ratio, KL estimate and IS weight.
+        """The actor's one pass of the forward: the detached log-ratio and IS weight, and the KL estimate.
 
         The pass writes into ``tensordict`` what the actor writes in TorchRL's forward (the
         distribution's parameters and, with a shared trunk such as TorchRL's
@@ -613,9 +613,11 @@ class SampleDropoutLossMixin(DropoutThresholdMixin):
         self._forward_record["actor_pass"] = actor_pass
         log_weight, _, kl_approx, log_is_weight = actor_pass
         # copies, not detached views: AOTAutograd rejects a view of a tensor whose graph is
-        # still in use when Dynamo breaks the forward into several graphs (OneHotCategorical)
+        # still in use when Dynamo breaks the forward into several graphs (OneHotCategorical);
+        # the KL estimate is only read without gradient (:meth:`_statistics`), and seldom
+        # (TorchRL's forward reports its own), so it is not copied
         detached = None if log_is_weight is None else log_is_weight.detach().clone()
-        return log_weight.detach().clone(), kl_approx.detach().clone(), detached
+        return log_weight.detach().clone(), kl_approx, detached
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

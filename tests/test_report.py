@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import json
 import math
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from torchrl_sd.report import stats
+from torchrl_sd.report import plots, stats, tables
 from torchrl_sd.report.cells import atari_reference_scores, build_cells, read_packaged_text
 from torchrl_sd.report.cli import Arguments, main, write_report
 from torchrl_sd.report.runs import RECORD_SUFFIX, find_run_dirs, load_run, load_runs
@@ -50,8 +51,7 @@ def write_run(
     delta: float | None = 0.5,
     variance: float | None = None,
 ) -> Path:
-    """A run directory whose final return is ``final``: one early return far off (outside the
-    last 10), ten ``final -/+ 1`` in turn, then a last row without train_return."""
+    """A run of final return ``final``: one early return far off, ten ``final -/+ 1``, an empty."""
     path.mkdir(parents=True)
     (path / "config.yaml").write_text(
         f"algo:\n  name: {algo}\n  baseline: {BASELINE.get(algo, algo)}\n"
@@ -114,8 +114,7 @@ def report(sweep: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as handle:
-        return list(csv.DictReader(handle))
+    return list(csv.DictReader(io.StringIO(path.read_text())))
 
 
 def result(report: Path, env: str, algo: str) -> dict[str, str]:
@@ -129,8 +128,7 @@ def aggregates(report: Path, metric: str = "probability_of_improvement") -> dict
 
 
 def test_final_return_definition_and_config_read_literally(tmp_path: Path, monkeypatch):
-    """The final returns' definitions; a config that asks for the machine's environment gets its
-    text, never the value."""
+    """The final returns' definitions; a config's ``${oc.env:...}`` read as text, never resolved."""
     run = load_run(write_run(tmp_path / "r", "dog-run", "ppo", 0, 123.0))
     assert run.final_return == pytest.approx(123.0) and run.warnings == []
     summary = json.loads((run.path / "summary.json").read_text()) | {"final_return": 100.0}
@@ -191,11 +189,9 @@ def test_results_by_hand_mark_pairs_and_runs_left_out(report: Path):
 
 
 def test_columns_include_unfinished_group_by_and_variants_order(sweep, tmp_path, monkeypatch):
-    """--include-unfinished, --group-by; the baseline, then its two-sided, left and right
-    variants (the ablation's order)."""
+    """--include-unfinished, --group-by; a baseline, then its two-sided, left, right variants."""
     row = result(report_of(sweep, args=("--include-unfinished",)), "HalfCheetah-v5", "ppo")
-    assert row["n_seeds"] == "4"
-    assert float(row["mean"]) == pytest.approx((1000 + 1100 + 1300 + 9999) / 4)
+    assert row["n_seeds"] == "4" and float(row["mean"]) * 4 == pytest.approx(13399)  # 9999 too
     for seed, delta in enumerate([0.1, 0.5]):
         path = tmp_path / "runs" / str(seed)
         write_run(path, "dog-run", "sd_ppo", seed, 10.0 * (seed + 1), delta=delta)
@@ -215,8 +211,7 @@ def test_columns_include_unfinished_group_by_and_variants_order(sweep, tmp_path,
 
 
 def test_estimators_by_hand_and_against_rliable():
-    """By hand, rliable's P(X > Y); and each resample given by counts against the statistic of
-    its runs repeated that often (rliable's for the IQM)."""
+    """By hand; rliable's P(X > Y); a resample's statistic as that of its runs repeated."""
     from rliable import metrics  # its Mann-Whitney form, one task: (runs, 1) arrays
 
     # IQM, 8 values: drop the lowest 2 and the highest 2, mean of 3, 4, 5, 6
@@ -230,23 +225,20 @@ def test_estimators_by_hand_and_against_rliable():
         stats.aggregate_interval(scores, "mode")
     with pytest.raises(ValueError, match="no task with scores for both"):
         stats.probability_of_improvement({"a": [1.0]}, {"b": [1.0]})
-    direct = {
-        "iqm": lambda tasks: metrics.aggregate_iqm(np.concatenate(tasks)),
-        "mean": lambda tasks: np.concatenate(tasks).mean(),
-        "median": lambda tasks: np.median(np.concatenate(tasks)),
-    }
+    direct = {"iqm": metrics.aggregate_iqm, "mean": np.mean, "median": np.median}
     # 7 runs: floor(7/4) = 1 trimmed at each end, where floor(8/4) would be 2
     strata = [np.array([0.3, 0.1, 0.9, 0.4]), np.array([0.5, 0.2]), np.array([0.7])]
     counts, _ = stats.resamples(strata, reps=1, seed=0)
     for name, statistic in stats.AGGREGATE_STATISTICS.items():
         for row, value in enumerate(statistic(strata, counts)):
-            tasks = [np.repeat(s, c[row]) for s, c in zip(strata, counts, strict=True)]
-            assert value == pytest.approx(direct[name](tasks), abs=1e-12), name
+            runs = np.concatenate(
+                [np.repeat(s, c[row]) for s, c in zip(strata, counts, strict=True)]
+            )
+            assert value == pytest.approx(direct[name](runs), abs=1e-12), name
 
 
 def test_resamples_exact_by_hand_and_drawn_seeded_by_the_data(monkeypatch):
-    """Exact up to the limit; above it, the same runs give the same interval whatever the tasks
-    are named or the runs' order."""
+    """Exact up to the limit; above it, drawn seeded by the runs (not their names or order)."""
     counts, probability = stats.resamples_of(5)
     assert len({tuple(row) for row in counts.tolist()}) == len(counts) == 126  # C(9, 5)
     assert (counts.sum(axis=1) == 5).all() and probability.sum() == pytest.approx(1.0, abs=1e-15)
@@ -302,9 +294,8 @@ def test_aggregates_and_atari_normalisation_by_hand(report: Path, tmp_path: Path
     assert atari["normalisation"] == "human-normalised"
 
 
-def test_probability_of_improvement_per_task_and_versus_by_hand(tmp_path: Path, capsys):
-    """P(X > Y) per task over all pairs of seeds, ties counting a half; each task alone; and a
-    further pair of --versus X:Y."""
+def test_probability_of_improvement_per_task_and_versus_by_hand(tmp_path: Path):
+    """P(X > Y) over all pairs of seeds, ties a half; per task, per family, and --versus X:Y."""
     finals = {
         ("HalfCheetah-v5", "ppo"): [1.0, 3.0],
         ("HalfCheetah-v5", "sd_ppo"): [2.0, 2.0],
@@ -326,21 +317,16 @@ def test_probability_of_improvement_per_task_and_versus_by_hand(tmp_path: Path, 
     text = (out / "aggregates.md").read_text()
     assert "### Pendulum-v1: probability of improvement" in text
     assert "--versus nope:ppo: no run labelled nope" in text
-    with pytest.raises(SystemExit):
-        main([str(runs), "--versus", "sd_ppo"])
-    assert "expected two labels as X:Y, got 'sd_ppo'" in capsys.readouterr().err
 
 
+@pytest.mark.skipif(not SHARED_DATA.exists(), reason="../shared/data is absent")
 def test_packaged_data_equals_shared_data():
-    if not SHARED_DATA.exists():
-        pytest.skip("../shared/data is absent")
     for name in ("atari_reference_scores.csv", "paper_mujoco_dmc.csv", "paper_atari.csv"):
         assert read_packaged_text(name) == (SHARED_DATA / name).read_text(), name
 
 
 def test_page_table_by_hand(tmp_path: Path):
-    """A declared page table: its rows in declared order per task, each column's text, P(X > Y)
-    on the row's task against the baseline its column names for the row."""
+    """Rows in declared order per task, each column's text, P(X > Y) against the column's baseline."""
     finals = {("dog-run", "ppo"): [10.0, 20.0, 30.0], ("dog-run", "sd_ppo"): [15.0, 25.0, 35.0]}
     finals |= {("dog-run", "sd_ppo_quantile"): [1000.0 * (k + 1) for k in range(5)]}
     declared = {"name": "t", "rows": {"SD": "sd_ppo", "PPO": "ppo", "Q": "sd_ppo_quantile"}}
@@ -353,10 +339,8 @@ def test_page_table_by_hand(tmp_path: Path):
     _, _, *rows = [line.split(" | ") for line in (out / "tables" / "t.md").read_text().splitlines()]
     # 3 runs: the mean and the runs' range; 5: the mean and its interval (the extremes of the
     # resample means, 1,000 and 5,000, have probability 5^-5 each, below 2.5%)
-    assert [r[:3] for r in rows[:2]] == [
-        ["| SD", "3", "25.0 (range 15.0–35.0)"],
-        ["| PPO", "3", "20.0 (range 10.0–30.0)"],
-    ]
+    assert rows[0][:3] == ["| SD", "3", "25.0 (range 15.0–35.0)"]
+    assert rows[1][:3] == ["| PPO", "3", "20.0 (range 10.0–30.0)"]
     assert rows[2][:2] == ["| Q", "5"] and rows[2][2].startswith("3,000.0 [")
     assert rows[2][3] == "1,000; 2,000; 3,000; 4,000; 5,000"
     # P(sd_ppo > ppo): 15 beats 10; 25 beats 10, 20; 35 beats all three: 6 of 9 pairs
@@ -370,13 +354,11 @@ def test_page_table_by_hand(tmp_path: Path):
 def test_diagnostics_by_hand_and_figures_written(report: Path):
     rows = read_csv(report / "diagnostics.csv")
     row = next(r for r in rows if r["env"] == "HalfCheetah-v5" and r["algo"] == "sd_ppo")
-    assert int(row["n_seeds"]) == 3
+    assert (row["n_seeds"], row["early_stop_step_mean"]) == ("3", "")  # never logged
     # every run logs surrogate_variance 0.1 * (i + 1) for its 12 rows: mean 0.65, equal over seeds
-    assert float(row["surrogate_variance_mean"]) == pytest.approx(0.65)
-    assert float(row["log_ratio_max_mean"]) == pytest.approx(np.log(1.2))
-    assert float(row["log_ratio_min_mean"]) == pytest.approx(np.log(0.8))
-    assert float(row["kept_fraction_mean"]) == pytest.approx(0.9)
-    assert row["early_stop_step_mean"] == ""  # never logged
+    names = ("surrogate_variance", "log_ratio_max", "log_ratio_min", "kept_fraction")
+    means = [float(row[f"{name}_mean"]) for name in names]
+    assert means == pytest.approx([0.65, np.log(1.2), np.log(0.8), 0.9])
     text = (report / "diagnostics.md").read_text()
     assert "## HalfCheetah-v5" in text and "| sd_ppo | 3 | 0.65 [0.65, 0.65] |" in text
     kinds = ("returns", "diagnostics")
@@ -388,14 +370,12 @@ def test_diagnostics_by_hand_and_figures_written(report: Path):
 
 
 def test_dropout_over_training_and_after_step_diagnostics_by_hand(tmp_path: Path):
-    """Each run cut into parts of its frames: kept fractions and ratio extremes per part, and the
-    part's means of the all-sample measures, pooled over seeds (n = 1: the value; 2 to 4: the
-    range; 5: the exact percentile interval); and the mean over iterations of the after-step
-    columns, non-finite values skipped."""
+    """Per part of a run's frames its kept fractions, ratio extremes and means, pooled over seeds;
+    the after-step diagnostics' means over iterations, non-finite values skipped."""
     metrics = "iteration,frames,train_return,kept_fraction,ratio_max,ratio_min,ratio_max_after,"
     metrics += "ratio_min_after,ratio_deviation_after,surrogate_variance,ratio_deviation\n"
     metrics += "0,2048,1.0,1.0,1.1,0.9,1.2,0.8,0.1,0.5,0.05\n1,4096,2.0,0.5,1.5,0.7,1.6,0.65,0.3,0.6,0.25\n"
-    metrics += "2,6144,3.0,1.0,1.2,0.8,1.3,0.75,,0.7,0.15\n3,8192,4.0,0.9,1.3,0.6,inf,,,0.8,0.2\n"
+    metrics += "2,7500,3.0,1.0,1.2,0.8,1.3,0.75,,0.7,0.15\n3,8192,4.0,0.9,1.3,0.6,inf,,,0.8,0.2\n"
     write_run(tmp_path / "runs" / "a", "dog-run", "sd_ppo", 3, 1.0, metrics=metrics)
     write_run(tmp_path / "runs" / "b", "dog-run", "ppo", 0, 1.0)  # logs no after-step column
     out = report_of(tmp_path / "runs")
@@ -403,17 +383,19 @@ def test_dropout_over_training_and_after_step_diagnostics_by_hand(tmp_path: Path
     parts = [(r["part"], r["frames_from"], r["frames_to"]) for r in rows[:3]]
     assert parts == [("1", "0", "819"), ("2", "819", "1638"), ("3", "1638", "2458")]
     part = {int(r["part"]): r for r in rows}
-    # 10 parts of 8,192 frames: the iterations ending at 2,048, 4,096, 6,144, 8,192 fall in
-    # parts 3, 5, 8 and 10 (the part p holds frames in ((p - 1) * 819.2, p * 819.2])
-    assert [int(part[p]["iterations"]) for p in range(1, 11)] == [0, 0, 1, 0, 1, 0, 0, 1, 0, 1]
-    assert (part[5]["kept_fraction_mean"], part[10]["ratio_min_min"]) == ("0.5", "0.6")
+    # 10 parts of 8,192 frames: the iterations ending at 2,048, 4,096, 7,500, 8,192 fall in
+    # parts 3, 5, 10 and 10 (the part p holds frames in ((p - 1) * 819.2, p * 819.2])
+    assert [int(part[p]["iterations"]) for p in range(1, 11)] == [0, 0, 1, 0, 1, 0, 0, 0, 0, 2]
+    assert part[5]["kept_fraction_mean"] == "0.5"
+    extremes = ("ratio_min_min", "ratio_max_max", "ratio_max_after_max", "kept_fraction_min")
+    assert [part[10][name] for name in extremes] == ["0.6", "1.3", "1.3", "0.9"]
     assert (part[5]["iterations_dropping"], part[3]["iterations_dropping"]) == ("1", "0")
-    # not logged (inf, empty) in that part's iteration, or no iteration
-    assert [part[10]["ratio_max_after_max"], part[8]["ratio_deviation_after_mean"]] == ["", ""]
+    # not logged (inf, empty) in that part's iterations, or no iteration
+    assert [part[10]["ratio_deviation_after_mean"], part[8]["kept_fraction_mean"]] == ["", ""]
     assert [part[1]["kept_fraction_mean"], part[1]["train_return_mean"]] == ["", ""]
     means = ("train_return", "surrogate_variance", "ratio_deviation", "ratio_deviation_after")
     assert [float(part[5][f"{n}_mean"]) for n in means] == pytest.approx([2.0, 0.6, 0.25, 0.3])
-    assert [float(part[10][f"{n}_mean"]) for n in means[:3]] == pytest.approx([4.0, 0.8, 0.2])
+    assert [float(part[10][f"{n}_mean"]) for n in means[:3]] == pytest.approx([3.5, 0.75, 0.175])
     text = (out / "dropout_over_training.md").read_text()
     assert "kept ratio ranges (least ratio_min, largest ratio_max) are over the samples" in text
     row = "| sd_ppo | 1 | 3,277-4,096 | 2 | 0.6 | 0.25 | 0.3 | 0.5000 | 0.5000 | 1 of 1 |"
@@ -446,11 +428,7 @@ def test_dropout_over_training_and_after_step_diagnostics_by_hand(tmp_path: Path
 
 
 def test_curves_and_the_variance_ratio_panel_by_hand(tmp_path: Path):
-    """Curves on a grid, their bands, and the diagnostics figure's ratio panel: an SD variant's
-    surrogate variance / its baseline's."""
-    from torchrl_sd.report.plots import _variance_ratio_lines
-    from torchrl_sd.report.tables import diagnostics_table
-
+    """Curves on a grid, their bands, the ratio panel: a variant's surrogate variance / its base's."""
     grid = np.array([0.0, 5.0, 10.0, 15.0])
     first = stats.interpolate_on_grid([0, 10], [0.0, 10.0], grid)
     second = stats.interpolate_on_grid([0, 10, 10], [2.0, 0.0, 12.0], grid)  # repeated frame
@@ -458,8 +436,7 @@ def test_curves_and_the_variance_ratio_panel_by_hand(tmp_path: Path):
     assert curves[1].tolist()[:3] == [2.0, 7.0, 12.0] and np.isnan(curves[0, 3])
     mean, low, high = stats.bootstrap_mean_interval(curves, reps=4000)
     assert mean[:3].tolist() == [1.0, 6.0, 11.0] and np.isnan(mean[3])
-    # point 0: runs 0 and 2, resample means 0, 1, 2 -> the band is [0, 2]
-    assert (low[0], high[0]) == (0.0, 2.0)
+    assert (low[0], high[0]) == (0.0, 2.0)  # point 0: runs 0 and 2, resample means 0, 1, 2
     x, y = np.array([[2.0, 4.0], [2.0, 8.0]]), np.array([[1.0, 2.0], [1.0, 4.0]])
     ratio, low, high = stats.bootstrap_ratio_interval(x, y)
     # column 1, x and y resampled separately: means 4, 6, 8 and 2, 3, 4 (probabilities 1/4, 1/2,
@@ -467,20 +444,20 @@ def test_curves_and_the_variance_ratio_panel_by_hand(tmp_path: Path):
     assert (ratio.tolist(), low.tolist(), high.tolist()) == ([2.0, 2.0], [2.0, 1.0], [2.0, 4.0])
     with pytest.raises(ValueError, match="alike"):
         stats.bootstrap_ratio_interval(x, y[:, :1])
-
     for algo in ("ppo", "sd_ppo"):
         for seed in range(2):  # the baseline's variance 0.4, the variant's 0.1 and 0.3 (mean 0.2)
             variance = 0.4 if algo == "ppo" else 0.1 + 0.2 * seed
             write_run(tmp_path / f"{algo}{seed}", "dog-run", algo, seed, 1.0, variance=variance)
     cells = build_cells(load_runs([tmp_path]), reps=200)
-    [(label, grid, (ratio, low, high))] = _variance_ratio_lines(cells, "dog-run", cells.labels)
+    lines = plots._variance_ratio_lines(cells, "dog-run", cells.labels)
+    [(label, grid, (ratio, low, high))] = lines
     assert label == "sd_ppo" and len(grid) == 12 and np.allclose(ratio, 0.5)
     # the variant's two seeds resampled: means 0.1, 0.2, 0.3 -> ratios 0.25, 0.5, 0.75
     assert np.allclose(low, 0.25) and np.allclose(high, 0.75)
-    row = next(r for r in diagnostics_table(cells).to_dict("records") if r["algo"] == "sd_ppo")
-    interval = [row[f"surrogate_variance_{s}"] for s in ("mean", "ci_low", "ci_high")]
-    assert interval == pytest.approx([0.2, 0.1, 0.3])
-    assert row["surrogate_variance_std"] == pytest.approx(statistics.stdev([0.1, 0.3]))
+    diagnostics = tables.diagnostics_table(cells).to_dict("records")
+    row = next(r for r in diagnostics if r["algo"] == "sd_ppo")
+    summary = [row[f"surrogate_variance_{s}"] for s in ("mean", "std", "ci_low", "ci_high")]
+    assert summary == pytest.approx([0.2, statistics.stdev([0.1, 0.3]), 0.1, 0.3])
 
 
 #: A command line with one bad input ({t}: the test's directory) and what its error line says.
@@ -488,12 +465,11 @@ BAD_INPUTS = {
     "missing": ("{t}/none", "{t}/none: no such file or directory"),
     "empty": ("{t}/empty", "{t}/empty: no run in it"),
     "script": ("{t}/none", "{t}/none: no such file or directory"),
+    "script versus one": ("{t}/runs --versus sd_ppo --out {t}/none", "X:Y, got 'sd_ppo'"),
+    "script versus three": ("{t}/runs --versus a:b:c --out {t}/none", "X:Y, got 'a:b:c'"),
     "page column": ("{t}/runs --page-tables {t}/column.json", "unknown column 'wall time'"),
     "page row": ("{t}/runs --page-tables {t}/row.json --out {t}/none", "sd_ppo_variance, ppo[x]"),
-    "record name clash": (
-        "archive {t}/runs {t}/b --to {t}/r",
-        "give the record name a.run.json.gz",
-    ),
+    "record name clash": ("archive {t}/runs {t}/b --to {t}/r", "the record name a.run.json.gz"),
     "rebuild unreadable": ("rebuild {t}/runs_report {t}/empty", "{t}/empty/arguments.json: cannot"),
     "rebuild input gone": ("rebuild {t}/gone_report", "its input {t}/gone does not exist"),
 }
@@ -516,15 +492,15 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(
     shutil.rmtree(tmp_path / "gone")
     argv, says = (text.format(t=tmp_path) for text in BAD_INPUTS[kind])
     capsys.readouterr()
-    if kind == "script":
+    if kind.startswith("script"):
         monkeypatch.setattr(sys, "argv", ["report.py", *argv.split()])
         with pytest.raises(SystemExit) as exit_info:
             runpy.run_path(str(REPO / "recipes" / "report.py"), run_name="__main__")
         assert exit_info.value.code == 2
     else:
         assert main(argv.split()) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("report") and ": error: " in err
+    [err] = [line for line in capsys.readouterr().err.splitlines() if line[:1] not in "u "]
+    assert err.startswith("report") and ": error: " in err  # after argparse's usage
     assert says in err and not (tmp_path / "none").exists()
     assert not [report for report in reports if (report / "results.csv").exists()]
 
@@ -534,8 +510,7 @@ def report_files(out: Path) -> dict[str, bytes]:
 
 
 def test_a_report_from_records_equals_the_one_from_runs_and_rebuilds_moved(tmp_path: Path):
-    """Archive finished runs, delete them, report from the records: the same report. Its
-    arguments.json names the inputs relative to the report, so a copied tree rebuilds."""
+    """Archive runs, delete them, report from the records: the same; a copied tree rebuilds."""
     runs, tree = tmp_path / "sweep", tmp_path / "docs"
     for seed, final in enumerate([10.0, 20.0, 30.0]):
         path = runs / f"algo=ppo,seed={seed}"
@@ -602,9 +577,8 @@ COMMITTED_REPORTS = sorted(
 
 @pytest.mark.parametrize("report_dir", COMMITTED_REPORTS)
 def test_a_committed_report_rebuilds_from_its_records(report_dir: str, tmp_path: Path):
-    """Its arguments.json names inputs under docs/results/ holding run records only, and every
-    file but the figures (whose bytes depend on matplotlib's version) comes from them byte for
-    byte."""
+    """Its inputs: run records under docs/results/; every file but the figures from them again,
+    numbers to 12 significant digits (a float's last digit can differ between CPUs)."""
     some = {"main1m/report", "main10m/report", "main1m/controls/report_espo_mb"}
     assert some <= set(COMMITTED_REPORTS)
     committed = DOCS_RESULTS / report_dir
@@ -614,23 +588,13 @@ def test_a_committed_report_rebuilds_from_its_records(report_dir: str, tmp_path:
         assert path.is_relative_to(DOCS_RESULTS) and runs, (report_dir, path)
         assert all(run.name.endswith(RECORD_SUFFIX) for run in runs), (report_dir, path)
     write_report(**vars(arguments) | {"out": tmp_path, "figures": False})
-    files = {str(p.relative_to(committed)) for p in committed.rglob("*") if p.is_file()}
-    rebuilt = {str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file()}
-    assert rebuilt == {name for name in files if not name.startswith("figures/")}
-    for name in sorted(rebuilt - {"arguments.json"}):  # arguments: its inputs are relative
-        if name.endswith(".csv"):
-            assert_same_csv(tmp_path / name, committed / name)
-        else:
-            assert (tmp_path / name).read_text() == (committed / name).read_text(), name
-
-
-def assert_same_csv(rebuilt: Path, committed: Path) -> None:
-    """The same cells; numbers equal to 12 significant digits (a float's last digit can differ
-    between CPUs; any change of method or input moves far more digits than that)."""
-    rows = [list(csv.reader(path.open(newline=""))) for path in (rebuilt, committed)]
-    assert [len(r) for r in rows[0]] == [len(r) for r in rows[1]], committed.name
-    for new, old in zip(sum(rows[0], []), sum(rows[1], []), strict=True):
-        same = new == old or math.isclose(
-            float(new), float(old), rel_tol=1e-12
-        )  # else: not numbers
-        assert same, (committed.name, new, old)
+    rebuilt, files = report_files(tmp_path), report_files(committed)
+    assert set(rebuilt) == {name for name in files if not name.startswith("figures/")}
+    for name in sorted(set(rebuilt) - {"arguments.json"}):  # arguments: its inputs are relative
+        if not name.endswith(".csv"):
+            assert rebuilt[name] == files[name], name
+            continue
+        rows = [list(csv.reader(io.StringIO(of[name].decode()))) for of in (rebuilt, files)]
+        assert [len(r) for r in rows[0]] == [len(r) for r in rows[1]], name
+        for new, old in zip(sum(rows[0], []), sum(rows[1], []), strict=True):
+            assert new == old or math.isclose(float(new), float(old), rel_tol=1e-12), (name, new)

@@ -11,6 +11,8 @@ from functools import cache
 from importlib import resources
 from typing import Any
 
+import numpy as np
+
 from torchrl_sd.report import stats
 from torchrl_sd.report.runs import FAMILIES, UNFINISHED, VARIANT_PREFIXES, Run
 
@@ -103,11 +105,6 @@ class Cells:
         envs = self.envs if envs is None else envs
         return [c for env in envs for la in self.labels if (c := self.get(env, la))]
 
-    def labels_in(self, family: str) -> list[str]:
-        """The labels with a run in ``family``, in column order."""
-        present = {label for (env, label) in self.cells if self.family[env] == family}
-        return [label for label in self.labels if label in present]
-
     def envs_in(self, family: str) -> list[str]:
         """The environments of ``family``, in row order."""
         return [env for env in self.envs if self.family[env] == family]
@@ -150,19 +147,11 @@ def _pair_labels(runs: list[Run]) -> tuple[dict[str, str], list[str]]:
     return pairs, notes
 
 
-def _differing_algo_keys(runs: list[Run]) -> list[str]:
-    """The ``algo.*`` config keys whose values differ between runs."""
-
-    def flatten(node: Any, prefix: str) -> dict[str, Any]:
-        if not isinstance(node, dict):
-            return {prefix: repr(node)}
-        return {
-            k: v for key, val in node.items() for k, v in flatten(val, f"{prefix}.{key}").items()
-        }
-
-    flats = [flatten(run.config.get("algo", {}), "algo") for run in runs]
-    keys = set().union(*flats) if len(flats) > 1 else set()
-    return sorted(k for k in keys if len({flat.get(k) for flat in flats}) > 1)
+def _flatten(node: Any, prefix: str) -> dict[str, Any]:
+    """A config's leaves by their dotted keys, as text."""
+    if not isinstance(node, dict):
+        return {prefix: repr(node)}
+    return {k: v for key, val in node.items() for k, v in _flatten(val, f"{prefix}.{key}").items()}
 
 
 def build_cells(
@@ -189,7 +178,9 @@ def build_cells(
         evals = [r.final_eval_return for r in cell.counted if r.final_eval_return is not None]
         cell.n_eval = len(evals)
         for prefix, values in (("", finals), ("eval_", evals)):
-            summary = (*stats.mean_std(values), *stats.mean_interval(values, reps, seed))
+            mean = float(np.mean(values)) if values else None
+            std = float(np.std(values, ddof=1)) if len(values) > 1 else None
+            summary = (mean, std, *stats.mean_interval(values, reps, seed))
             for name, value in zip(("mean", "std", "ci_low", "ci_high"), summary, strict=True):
                 setattr(cell, prefix + name, value)
         frames = [r.final_frames for r in cell.counted if r.final_frames is not None]
@@ -197,7 +188,9 @@ def build_cells(
         seeds = [r.seed for r in cell.counted]
         if len(set(seeds)) < len(seeds):
             notes.append(f"{cell.env} / {cell.label}: a seed appears in more than one counted run")
-        if differing := _differing_algo_keys(cell.counted):
+        flats = [_flatten(run.config.get("algo", {}), "algo") for run in cell.counted]
+        keys = set().union(*flats) if len(flats) > 1 else set()
+        if differing := sorted(k for k in keys if len({flat.get(k) for flat in flats}) > 1):
             notes.append(
                 f"{cell.env} / {cell.label}: the runs differ in {', '.join(differing)}; "
                 "they are pooled (split them with --group-by KEY)"
@@ -219,12 +212,10 @@ def build_cells(
 
     envs, labels = sorted(family, key=env_order), sorted(group, key=label_order)
     result = Cells(cells, envs, labels, family, pairs, include_unfinished, notes, reps, seed)
-    for env in envs:  # bold: per environment and group of columns, the highest mean
-        for head in dict.fromkeys(group[label] for label in labels):
-            members = [c for c in result.in_order([env]) if group[c.label] == head]
-            members = [c for c in members if c.mean is not None]
-            if len(members) > 1:
-                best = max(c.mean for c in members)
-                for c in members:
-                    c.best_in_group = c.mean == best
+    groups: dict[tuple[str, str], list[Cell]] = {}  # bold: per env and group the highest mean
+    for cell in (c for c in cells.values() if c.mean is not None):
+        groups.setdefault((cell.env, group[cell.label]), []).append(cell)
+    for members in groups.values():
+        for cell in members:
+            cell.best_in_group = len(members) > 1 and cell.mean == max(c.mean for c in members)
     return result

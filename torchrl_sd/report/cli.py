@@ -83,21 +83,19 @@ def write_report(dirs: Sequence[str | Path], out: Path, **options: Any) -> dict[
         f"tables/{table['name']}.md": tables.page_table(cells, diagnostic, table)
         for table in a.page_tables
     }
-    over_training = tables.dropout_over_training_table(cells)
+    parts = tables.dropout_over_training_table(cells)
     aggregate, notes = tables.aggregate_table(cells, a.reps, a.seed, a.versus)
     files: dict[str, str | pd.DataFrame] = {
         ARGUMENTS_FILE: a.to_json(),
         "results.md": tables.render_results(cells, runs),
         "diagnostics.md": tables.render_diagnostics(diagnostic, a.reps, a.seed),
-        "dropout_over_training.md": tables.render_dropout_over_training(
-            over_training, a.reps, a.seed
-        ),
+        "dropout_over_training.md": tables.render_dropout_over_training(parts, a.reps, a.seed),
         "aggregates.md": tables.render_aggregates(aggregate, notes, a.reps, a.seed),
         **page,
         "results.csv": tables.results_table(cells),
         "runs.csv": tables.runs_table(runs, a.include_unfinished),
         "diagnostics.csv": diagnostic,
-        "dropout_over_training.csv": over_training,
+        "dropout_over_training.csv": parts,
         "aggregates.csv": aggregate,
     }
     (a.out / "tables" if page else a.out).mkdir(parents=True, exist_ok=True)

@@ -60,9 +60,7 @@ def _colors(labels: list[str]) -> dict[str, Any]:
     return {label: cmap(i % cmap.N) for i, label in enumerate(labels)}
 
 
-def frame_grid(
-    cells: Cells, env: str, column: str = "train_return", points: int = GRID_POINTS
-) -> np.ndarray:
+def frame_grid(cells: Cells, env: str, column: str) -> np.ndarray:
     """The frame grid of ``env``'s curves of ``column`` (docs/reports.md, "Curves")."""
     logged = [
         run.column("frames")[np.isfinite(run.column("frames")) & np.isfinite(run.column(column))]
@@ -70,9 +68,9 @@ def frame_grid(
         for run in cell.counted
     ]
     frames = np.unique(np.concatenate(logged)) if logged else np.array([])
-    if len(frames) <= points:
+    if len(frames) <= GRID_POINTS:
         return frames.astype(float)
-    return np.linspace(frames[0], frames[-1], points)
+    return np.linspace(frames[0], frames[-1], GRID_POINTS)
 
 
 def seed_curves(
@@ -104,10 +102,6 @@ def _mean_band(cells: Cells, curves: np.ndarray) -> tuple:
     if curves.size == 0:
         return (np.full(curves.shape[1:], np.nan),) * 3
     return stats.bootstrap_mean_interval(curves, min(cells.reps, BAND_REPS), cells.seed)
-
-
-def _legend_label(cells: Cells, env: str, label: str) -> str:
-    return f"{label} (n={len(cells.get(env, label).counted)})"
 
 
 def frames_label(frames: float) -> str:
@@ -142,7 +136,8 @@ def plot_returns(cells: Cells, env: str, path: Path) -> bool:
         for label in labels:
             curves = seed_curves(cells.get(env, label).counted, column, grids[column])
             band = _mean_band(cells, curves)
-            _draw(ax, grids[column], band, colors[label], _legend_label(cells, env, label))
+            name = f"{label} (n={len(cells.get(env, label).counted)})"
+            _draw(ax, grids[column], band, colors[label], name)
         _frames_axis(ax)
         name = column.replace("_", " ")
         ax.set_ylabel(name)
@@ -202,7 +197,7 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
         if scale == "ratio":
             ax.axhline(1.0, color="grey", linestyle=":", linewidth=1)
         for label, index, grid, band in lines:
-            name = _legend_label(cells, env, label) if index == 0 else None
+            name = f"{label} (n={len(cells.get(env, label).counted)})" if index == 0 else None
             _draw(ax, grid, band, colors[label], name, linestyle="-" if index == 0 else "--")
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(ylabel, fontsize=8)

@@ -61,11 +61,9 @@ def find_run_dirs(root: str | Path) -> list[Path]:
 
 def _read_files(run_dir: Path) -> dict[str, str | None]:
     """The run's files as a record keeps them: text, ``None`` for a file it lacks."""
+    paths = {name: run_dir / name for name in (CONFIG_FILE, SUMMARY_FILE, METRICS_FILE)}
     return {
-        name: (run_dir / name).read_bytes().decode("utf-8", errors="replace")
-        if (run_dir / name).exists()
-        else None
-        for name in (CONFIG_FILE, SUMMARY_FILE, METRICS_FILE)
+        n: p.read_bytes().decode(errors="replace") if p.exists() else None for n, p in paths.items()
     }
 
 
@@ -109,19 +107,15 @@ def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int
                 raise ValueError(f"{run_dir} and {names[name]} both give the record name {name}")
             names[name] = run_dir
             files, now = _read_files(run_dir), datetime.datetime.now(datetime.timezone.utc)
+            now = now.isoformat(timespec="seconds")
             try:
                 summary = json.loads(files[SUMMARY_FILE] or "{}")
             except ValueError:  # a torn summary.json: the archiving machine's description instead
                 summary = {}
             record = {"format": RECORD_FORMAT, "version": RECORD_VERSION, "source": str(run_dir)}
-            record |= {
-                "files": files,
-                "machine": summary.get("machine") or machine_description(),
-                "git": summary.get("code") or git_commit(run_dir),
-                "archived_at": now.isoformat(timespec="seconds"),
-            }
-            data = json.dumps(record, sort_keys=True).encode()
-            data = gzip.compress(data, compresslevel=9, mtime=0)
+            record |= {"files": files, "machine": summary.get("machine") or machine_description()}
+            record |= {"git": summary.get("code") or git_commit(run_dir), "archived_at": now}
+            data = gzip.compress(json.dumps(record, sort_keys=True).encode(), 9, mtime=0)
             to.mkdir(parents=True, exist_ok=True)
             (to / f"{name}.tmp").write_bytes(data)
             os.replace(to / f"{name}.tmp", to / name)  # never a torn record
@@ -255,12 +249,9 @@ class Run:
         """Why the run is left out, or ``None`` when it is counted."""
         if self.counted(include_unfinished):
             return None
-        reasons = {
-            FAILED: ["failed" + (f": {self.error}" if self.error else "")],
-            UNFINISHED: ["unfinished (no summary.json)"],
-            COMPLETED: [],
-        }.get(self.status, [f"status {self.status}"])
-        return "; ".join(reasons + self.problems)
+        failed = "failed" + (f": {self.error}" if self.error else "")
+        known = {FAILED: [failed], UNFINISHED: ["unfinished (no summary.json)"], COMPLETED: []}
+        return "; ".join(known.get(self.status, [f"status {self.status}"]) + self.problems)
 
     def column(self, name: str) -> np.ndarray:
         """A metrics column (all NaN when the run did not log it)."""
@@ -304,11 +295,8 @@ def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
         run.seed = int(seed) if seed is not None else None
     except (TypeError, ValueError):
         run.warnings.append(f"seed {seed!r} is not an integer")
-    parts = [
-        f"{key.rsplit('.', 1)[-1]}={value}"
-        for key in group_by
-        if (value := nested_get(run.config, key)) is not None
-    ]
+    values = [(key.rsplit(".", 1)[-1], nested_get(run.config, key)) for key in group_by]
+    parts = [f"{name}={value}" for name, value in values if value is not None]
     run.label = f"{run.algo}[{','.join(parts)}]" if parts else run.algo
     try:
         run.metrics, warnings = read_metrics_tolerant(files.get(METRICS_FILE))

@@ -17,14 +17,8 @@ CONFIDENCE = 0.95
 EXACT_LIMIT = 100_000
 #: (strata, per stratum the counts of its runs per resample) -> the value per resample.
 Statistic = Callable[[list[np.ndarray], list[np.ndarray]], np.ndarray]
-
-
-def mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
-    """Mean and sample standard deviation (``None`` for fewer than 2 values)."""
-    if len(values) == 0:
-        return None, None
-    array = np.asarray(values, dtype=float)
-    return float(np.mean(array)), float(np.std(array, ddof=1)) if len(array) > 1 else None
+#: task -> the scores of its runs.
+Scores = Mapping[str, Sequence[float]]
 
 
 @cache
@@ -39,8 +33,7 @@ def resamples_of(n: int) -> tuple[np.ndarray, np.ndarray]:
 def resamples(
     strata: Sequence[np.ndarray], reps: int, seed: int
 ) -> tuple[list[np.ndarray], np.ndarray]:
-    """Per stratum the counts of its runs per resample, and each resample's probability: exact up
-    to :data:`EXACT_LIMIT` resamples, else ``reps`` draws seeded with ``seed`` and the data."""
+    """Per stratum its runs' counts per resample, and each resample's probability (exact or drawn)."""
     sizes = [len(stratum) for stratum in strata]
     if math.prod(math.comb(2 * n - 1, n) for n in sizes) <= EXACT_LIMIT:
         spaces = [resamples_of(n) for n in sizes]
@@ -128,10 +121,9 @@ AGGREGATE_STATISTICS: dict[str, Statistic] = {
 
 
 def aggregate_interval(
-    scores: Mapping[str, Sequence[float]], statistic: str, reps: int = 5000, seed: int = 0
+    scores: Scores, statistic: str, reps: int = 5000, seed: int = 0
 ) -> tuple[float, float, float]:
-    """``(estimate, ci_low, ci_high)`` of a statistic of :data:`AGGREGATE_STATISTICS` over
-    ``scores`` (task -> the scores of its runs), each task's runs resampled separately."""
+    """``(estimate, ci_low, ci_high)`` of a statistic of :data:`AGGREGATE_STATISTICS`."""
     if statistic not in AGGREGATE_STATISTICS:
         raise ValueError(f"unknown statistic {statistic!r}: one of {sorted(AGGREGATE_STATISTICS)}")
     tasks = [np.asarray(v, dtype=float) for v in scores.values() if len(v)]
@@ -141,13 +133,9 @@ def aggregate_interval(
 
 
 def probability_of_improvement(
-    x: Mapping[str, Sequence[float]],
-    y: Mapping[str, Sequence[float]],
-    reps: int = 5000,
-    seed: int = 0,
+    x: Scores, y: Scores, reps: int = 5000, seed: int = 0
 ) -> tuple[float, float, float, int]:
-    """``(estimate, ci_low, ci_high, n_tasks)`` of :math:`P(X > Y)` over the tasks both ran
-    (rliable's Mann-Whitney form; docs/reports.md)."""
+    """``(estimate, ci_low, ci_high, n_tasks)`` of :math:`P(X > Y)` over the tasks both ran."""
     tasks = [task for task in x if task in y and len(x[task]) and len(y[task])]
     if not tasks:
         raise ValueError(f"no task with scores for both: {sorted(x)} and {sorted(y)}")
@@ -195,8 +183,7 @@ def mean_interval(values: list[float], reps: int, seed: int) -> tuple[float | No
 def bootstrap_ratio_interval(
     numerator: np.ndarray, denominator: np.ndarray, reps: int = 5000, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    r""":math:`\bar x / \bar y` per column of two sets of ``(n_runs, n_points)`` curves (NaN
-    skipped; each set resampled separately) and its 95% interval."""
+    r""":math:`\bar x / \bar y` per column of two sets of curves, and its 95% interval."""
     x, y = np.asarray(numerator, dtype=float), np.asarray(denominator, dtype=float)
     if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1] or not len(x) or not len(y):
         raise ValueError(f"curves must be (n_runs, n_points) alike, got {x.shape} and {y.shape}")

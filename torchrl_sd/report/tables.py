@@ -1,5 +1,4 @@
-"""The report's tables (docs/reports.md, "Files written"): DataFrames written as CSV, and as
-Markdown through one spec, with the number formats of every report file."""
+"""The report's tables (docs/reports.md, "Files written"): DataFrames, as CSV and Markdown."""
 
 from __future__ import annotations
 
@@ -19,7 +18,7 @@ from torchrl_sd.run_schema import FINAL_WINDOW, METRIC_COLUMNS
 
 #: A table spec: Markdown header -> the text of a row's cell.
 Spec = dict[str, Callable[[dict[str, Any]], str]]
-g3 = "{:.3g}".format
+g3, thousands = "{:.3g}".format, "{:,.0f}".format
 
 
 def method_note(reps: int, seed: int) -> str:
@@ -31,7 +30,7 @@ def method_note(reps: int, seed: int) -> str:
     )
 
 
-def frame(rows: list[dict[str, Any]], columns: Sequence[str]) -> pd.DataFrame:
+def frame(rows: list[dict[str, Any]] | list[tuple], columns: Sequence[str]) -> pd.DataFrame:
     """``rows`` as a DataFrame of ``columns`` holding the values as given (no casting)."""
     return pd.DataFrame(rows, columns=list(columns), dtype=object)
 
@@ -47,10 +46,6 @@ def format_number(value: float | None, like: float | None = None) -> str:
     magnitude = abs(like if like is not None and math.isfinite(like) else value)
     decimals = 0 if magnitude >= 1000 else 1 if magnitude >= 10 else 2 if magnitude >= 1 else 3
     return f"{value:.{decimals}f}"
-
-
-def thousands(value: float, digits: int) -> str:
-    return f"{value:,.{digits}f}"
 
 
 def interval_text(text: Callable[[float], str], estimate: float, low: float, high: float) -> str:
@@ -84,20 +79,21 @@ def kept_text(kept: float) -> str:
     return f"{kept:.4f}"
 
 
-def _csv_value(value: Any) -> str:
-    if value is None or isinstance(value, float) and not math.isfinite(value):
-        return ""
-    if isinstance(value, bool):
-        return str(value).lower()
-    return repr(value) if isinstance(value, float) else str(value)  # a float exactly
-
-
 def write_csv(path: Path, table: pd.DataFrame) -> None:
-    """Write a DataFrame: ``None``/NaN empty, bools ``true``/``false``, floats exact."""
+    """Write a DataFrame: ``None``/NaN empty, bools ``true``/``false``, floats exact (repr)."""
+
+    def text(v: Any) -> str:
+        if v is None or isinstance(v, float) and not math.isfinite(v):
+            return ""
+        return (
+            str(v).lower() if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)
+        )
+
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(table.columns)
-        writer.writerows([_csv_value(v) for v in row] for row in table.itertuples(index=False))
+        writer.writerows(
+            [table.columns, *([text(v) for v in row] for row in table.itertuples(index=False))]
+        )
 
 
 def markdown(table: pd.DataFrame, spec: Spec | None = None) -> str:
@@ -183,7 +179,8 @@ def _family_tables(cells: Cells, heading: str, evaluation: bool = False) -> list
     """Per family, a heading and its table: environments as rows, labels as columns."""
     lines = []
     for family in cells.families():
-        labels, envs = cells.labels_in(family), cells.envs_in(family)
+        envs = cells.envs_in(family)
+        labels = [la for la in cells.labels if any(cells.get(e, la) for e in envs)]
         if evaluation:
             envs = [e for e in envs if any((c := cells.get(e, la)) and c.n_eval for la in labels)]
         table = pd.DataFrame(
@@ -253,7 +250,7 @@ def _diagnostic(*names: str, text: Callable[[float], str]) -> Callable[[dict[str
 
 def _final_returns(row: dict[str, Any]) -> str:
     finals, cells = [run.final_return for run in row["cell"].counted], row["cells"]
-    return over_runs_text(finals, lambda v: thousands(v, row["digits"]), cells.reps, cells.seed)
+    return over_runs_text(finals, f"{{:,.{row['digits']}f}}".format, cells.reps, cells.seed)
 
 
 #: The columns of a page table: name -> the text of a row (its cell, name, diagnostics, digits).
@@ -263,8 +260,7 @@ PAGE_COLUMNS: Spec = {
     "n": lambda r: str(len(r["cell"].counted)),
     "final return": _final_returns,
     "seeds' final returns": lambda r: "; ".join(
-        thousands(run.final_return, 0)
-        for run in sorted(r["cell"].counted, key=lambda x: x.seed or 0)
+        thousands(run.final_return) for run in sorted(r["cell"].counted, key=lambda x: x.seed or 0)
     ),
     "kept fraction": _diagnostic("kept_fraction", text=kept_text),
     "steps per iteration": _diagnostic("early_stop_step", text="{:#.4g}".format),
@@ -434,47 +430,28 @@ def dropout_over_training_table(cells: Cells, parts: int = TRAINING_PARTS) -> pd
     return frame(rows, OVER_TRAINING_COLUMNS)
 
 
-def _range_text(lows: list[float | None], highs: list[float | None]) -> str:
-    low = min((v for v in lows if v is not None), default=None)
-    high = max((v for v in highs if v is not None), default=None)
-    if low is None and high is None:
-        return ""
-    return "[" + ", ".join("" if v is None else g3(v) for v in (low, high)) + "]"
-
-
 def _pooled_parts(table: pd.DataFrame, reps: int, seed: int) -> list[dict[str, Any]]:
     """The runs of each (env, algo, part) of :func:`dropout_over_training_table` pooled."""
     pooled = []
     for (env, algo, _), of in table.groupby(["env", "algo", "part"], sort=False):
-
-        def values(name: str, of: pd.DataFrame = of) -> list[float]:
-            return [v for v in of[name] if v is not None]
-
-        kept, least, first = values("kept_fraction_mean"), values("kept_fraction_min"), of.iloc[0]
-        pooled.append(
-            {"env": env, "algo": algo, "n": str(len(of))}
-            | {"frames": f"{first['frames_from']:,}-{first['frames_to']:,}"}
-            | {
-                header: over_runs_text(
-                    values(f"{name}_mean"),
-                    (lambda v: thousands(v, 0)) if name == "train_return" else g3,
-                    reps,
-                    seed,
-                )
-                for name, header in OVER_TRAINING_MEANS.items()
-            }
-            | {"kept": kept_text(float(np.mean(kept))) if kept else ""}
-            | {"least kept": kept_text(min(least)) if least else ""}
-            | {
-                "iterations dropping": f"{sum(of['iterations_dropping'])} of {sum(of['iterations'])}"
-            }
-            | {
-                f"kept ratio range{after}": _range_text(
-                    of[f"ratio_min{s}_min"], of[f"ratio_max{s}_max"]
-                )
-                for after, s in (("", ""), (" after the step", "_after"))
-            }
-        )
+        values = {name: [v for v in of[name] if v is not None] for name in of.columns}
+        kept, least, first = values["kept_fraction_mean"], values["kept_fraction_min"], of.iloc[0]
+        row = {"env": env, "algo": algo, "n": str(len(of))}
+        row["frames"] = f"{first['frames_from']:,}-{first['frames_to']:,}"
+        for name, header in OVER_TRAINING_MEANS.items():
+            text = thousands if name == "train_return" else g3
+            row[header] = over_runs_text(values[f"{name}_mean"], text, reps, seed)
+        row["kept"] = kept_text(float(np.mean(kept))) if kept else ""
+        row["least kept"] = kept_text(min(least)) if least else ""
+        row["iterations dropping"] = f"{sum(of['iterations_dropping'])} of {sum(of['iterations'])}"
+        for after, s in (("", ""), (" after the step", "_after")):
+            ends = (
+                min(values[f"ratio_min{s}_min"], default=None),
+                max(values[f"ratio_max{s}_max"], default=None),
+            )
+            text = "[" + ", ".join("" if v is None else g3(v) for v in ends) + "]"
+            row[f"kept ratio range{after}"] = "" if ends == (None, None) else text
+        pooled.append(row)
     return pooled
 
 
@@ -519,19 +496,16 @@ def render_dropout_over_training(over_training: pd.DataFrame, reps: int, seed: i
 AGGREGATE_COLUMNS: tuple[str, ...] = tuple(
     "group normalisation metric algo baseline estimate ci_low ci_high n_tasks n_runs".split()
 )
-#: The statistics of :data:`~torchrl_sd.report.stats.AGGREGATE_STATISTICS` per group of tasks.
-GROUP_METRICS: tuple[str, ...] = ("iqm", "mean", "median")
-POI = "probability_of_improvement"
-MIN_MAX = "min-max normalised per task"
-#: A group of tasks: its name, normalisation and scores (label -> task -> scores of its runs).
-ScoreGroup = tuple[str, str, dict[str, dict[str, list[float]]]]
+POI, MIN_MAX = "probability_of_improvement", "min-max normalised per task"
 
 
-def normalised_groups(cells: Cells) -> tuple[list[ScoreGroup], list[str]]:
-    """Per family (and MuJoCo+DMC together) the normalised final returns, and notes."""
+def aggregate_table(
+    cells: Cells, reps: int = 5000, seed: int = 0, versus: Sequence[tuple[str, str]] = ()
+) -> tuple[pd.DataFrame, list[str]]:
+    """Rows of ``aggregates.csv`` and notes (docs/reports.md, "Files written")."""
     notes: list[str] = []
     reference = atari_reference_scores()
-    groups = []
+    groups = []  # per family (and MuJoCo+DMC together): name, normalisation, label -> task -> scores
     for family in cells.families():
         raw = cells.finals_by_task(cells.envs_in(family))
         out: dict[str, dict[str, list[float]]] = {}
@@ -560,14 +534,6 @@ def normalised_groups(cells: Cells) -> tuple[list[ScoreGroup], list[str]]:
             for label, by_env in scores.items():
                 merged.setdefault(label, {}).update(by_env)
         groups.append(("+".join(g[0] for g in non_atari), MIN_MAX, merged))
-    return groups, notes
-
-
-def aggregate_table(
-    cells: Cells, reps: int = 5000, seed: int = 0, versus: Sequence[tuple[str, str]] = ()
-) -> tuple[pd.DataFrame, list[str]]:
-    """Rows of ``aggregates.csv`` and notes (docs/reports.md, "Files written")."""
-    groups, notes = normalised_groups(cells)
     compared = cells.ordered_pairs()
     for pair in versus:
         missing = [label for label in pair if label not in cells.labels]
@@ -575,16 +541,14 @@ def aggregate_table(
             notes.append(f"--versus {pair[0]}:{pair[1]}: no run labelled {', '.join(missing)}")
         elif pair not in compared:
             compared.append(pair)
-    rows: list[dict[str, Any]] = []
+    rows: list[tuple] = []  # of AGGREGATE_COLUMNS
     for name, normalisation, by_label in groups:
         for label in (la for la in cells.labels if by_label.get(la)):
-            scores = by_label[label]
-            for metric in GROUP_METRICS:
-                estimate, low, high = stats.aggregate_interval(scores, metric, reps, seed)
+            scores, runs = by_label[label], sum(len(v) for v in by_label[label].values())
+            for metric in ("iqm", "mean", "median"):
+                interval = stats.aggregate_interval(scores, metric, reps, seed)
                 rows.append(
-                    {"group": name, "normalisation": normalisation, "metric": metric}
-                    | {"algo": label, "estimate": estimate, "ci_low": low, "ci_high": high}
-                    | {"n_tasks": len(scores), "n_runs": sum(len(v) for v in scores.values())}
+                    (name, normalisation, metric, label, None, *interval, len(scores), runs)
                 )
     poi_groups = [(f, cells.envs_in(f)) for f in cells.families()]
     poi_groups += [("all", cells.envs)] * (len(cells.families()) > 1)
@@ -594,13 +558,9 @@ def aggregate_table(
         for variant, baseline in compared:
             x, y = raw.get(variant, {}), raw.get(baseline, {})
             if common := set(x) & set(y):
-                estimate, low, high, n_tasks = stats.probability_of_improvement(x, y, reps, seed)
-                rows.append(
-                    {"group": name, "normalisation": "none (raw final returns)", "metric": POI}
-                    | {"algo": variant, "baseline": baseline, "estimate": estimate}
-                    | {"ci_low": low, "ci_high": high, "n_tasks": n_tasks}
-                    | {"n_runs": sum(len(x[t]) + len(y[t]) for t in common)}
-                )
+                poi = stats.probability_of_improvement(x, y, reps, seed)  # with n_tasks
+                runs = sum(len(x[t]) + len(y[t]) for t in common)
+                rows.append((name, "none (raw final returns)", POI, variant, baseline, *poi, runs))
     return frame(rows, AGGREGATE_COLUMNS), notes
 
 

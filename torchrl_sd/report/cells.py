@@ -210,12 +210,11 @@ def build_cells(
         prefix = next((i for i, p in enumerate(VARIANT_PREFIXES) if label.startswith(p)), 3)
         return (index, head, label != head, prefix, label)
 
-    envs, labels = sorted(family, key=env_order), sorted(group, key=label_order)
-    result = Cells(cells, envs, labels, family, pairs, include_unfinished, notes, reps, seed)
     groups: dict[tuple[str, str], list[Cell]] = {}  # bold: per env and group the highest mean
     for cell in (c for c in cells.values() if c.mean is not None):
         groups.setdefault((cell.env, group[cell.label]), []).append(cell)
     for members in groups.values():
         for cell in members:
             cell.best_in_group = len(members) > 1 and cell.mean == max(c.mean for c in members)
-    return result
+    envs, labels = sorted(family, key=env_order), sorted(group, key=label_order)
+    return Cells(cells, envs, labels, family, pairs, include_unfinished, notes, reps, seed)

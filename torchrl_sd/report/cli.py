@@ -63,9 +63,8 @@ class Arguments:
         except (OSError, ValueError) as error:
             raise ValueError(f"{path}: cannot be read ({error})") from error
         inputs = [(out / name).resolve() for name in data.pop("inputs")]
-        for name in inputs:
-            if not name.exists():
-                raise ValueError(f"{path}: its input {name} does not exist")
+        if gone := [name for name in inputs if not name.exists()]:
+            raise ValueError(f"{path}: its input {gone[0]} does not exist")
         return cls(inputs, out, versus=[_label_pair(p) for p in data.pop("versus")], **data)
 
 
@@ -100,10 +99,8 @@ def write_report(dirs: Sequence[str | Path], out: Path, **options: Any) -> dict[
     }
     (a.out / "tables" if page else a.out).mkdir(parents=True, exist_ok=True)
     for name, content in files.items():
-        if isinstance(content, str):
-            (a.out / name).write_text(content)
-        else:
-            tables.write_csv(a.out / name, content)
+        write = Path.write_text if isinstance(content, str) else tables.write_csv
+        write(a.out / name, content)
     written = [a.out / name for name in files]
     written += plots.write_figures(cells, a.out / "figures") if a.figures else []
     counted = sum(run.counted(a.include_unfinished) for run in runs)

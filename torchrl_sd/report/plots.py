@@ -121,6 +121,7 @@ def _frames_axis(ax: Any) -> None:
 
     ax.set_xlabel("frames")
     ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: frames_label(value)))
+    ax.grid(alpha=0.3)
 
 
 def plot_returns(cells: Cells, env: str, path: Path) -> bool:
@@ -134,15 +135,13 @@ def plot_returns(cells: Cells, env: str, path: Path) -> bool:
     fig = _figure(6.0 * len(columns), 4.0)
     for ax, column in zip(fig.subplots(1, len(columns), squeeze=False)[0], columns, strict=True):
         for label in labels:
-            curves = seed_curves(cells.get(env, label).counted, column, grids[column])
-            band = _mean_band(cells, curves)
-            name = f"{label} (n={len(cells.get(env, label).counted)})"
-            _draw(ax, grids[column], band, colors[label], name)
+            runs = cells.get(env, label).counted
+            band = _mean_band(cells, seed_curves(runs, column, grids[column]))
+            _draw(ax, grids[column], band, colors[label], f"{label} (n={len(runs)})")
         _frames_axis(ax)
         name = column.replace("_", " ")
         ax.set_ylabel(name)
         ax.set_title(f"{env}: {name} (mean over seeds, 95% band)", fontsize=9)
-        ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     _save(fig, path, 1, title=False)
     return True
@@ -202,7 +201,6 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(ylabel, fontsize=8)
         _frames_axis(ax)
-        ax.grid(alpha=0.3)
     # one legend for all panels: in the first empty slot, else in the first panel
     handles, names = axes[0].get_legend_handles_labels()
     for ax in axes[len(panels) :]:
@@ -219,9 +217,8 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
 def write_figures(cells: Cells, out: Path) -> list[Path]:
     """Per environment its returns and diagnostics figures, into ``out``; the files written."""
     out.mkdir(parents=True, exist_ok=True)
-    figures = [
-        (out / f"{slug(env)}_{kind}.png", plot, env)
-        for env in cells.envs
-        for kind, plot in (("returns", plot_returns), ("diagnostics", plot_diagnostics))
+    kinds = (("returns", plot_returns), ("diagnostics", plot_diagnostics))
+    paths = [
+        (out / f"{slug(env)}_{kind}.png", plot, env) for env in cells.envs for kind, plot in kinds
     ]
-    return [path for path, plot, env in figures if plot(cells, env, path)]
+    return [path for path, plot, env in paths if plot(cells, env, path)]

@@ -31,8 +31,8 @@ from torchrl_sd.run_schema import (
 RECORD_SUFFIX = ".run.json.gz"
 RECORD_FORMAT = "torchrl_sd run record"
 RECORD_VERSION = 1
-#: Above this size the archive warns: a record should stay a few hundred kB.
-RECORD_SIZE_WARNING = 500 * 1024
+#: Above this size (kB) the archive warns: a record should stay a few hundred kB.
+RECORD_SIZE_WARNING = 500
 #: Directories never searched for runs: Hydra's and W&B's own ``config.yaml`` live there.
 _SKIPPED_DIRS = {"wandb", "checkpoints", "__pycache__"}
 #: Environment families in the order of the report.
@@ -115,15 +115,13 @@ def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int
             record = {"format": RECORD_FORMAT, "version": RECORD_VERSION, "source": str(run_dir)}
             record |= {"files": files, "machine": summary.get("machine") or machine_description()}
             record |= {"git": summary.get("code") or git_commit(run_dir), "archived_at": now}
-            data = gzip.compress(json.dumps(record, sort_keys=True).encode(), 9, mtime=0)
+            data = gzip.compress(json.dumps(record, sort_keys=True).encode(), mtime=0)
             to.mkdir(parents=True, exist_ok=True)
             (to / f"{name}.tmp").write_bytes(data)
             os.replace(to / f"{name}.tmp", to / name)  # never a torn record
             written.append((to / name, len(data)))
-            if len(data) > RECORD_SIZE_WARNING:
-                notes.append(
-                    f"{to / name}: {len(data) / 1024:.0f} kB, more than a record should hold"
-                )
+            if (size := len(data) / 1024) > RECORD_SIZE_WARNING:
+                notes.append(f"{to / name}: {size:.0f} kB, more than a record should hold")
     return written, notes
 
 
@@ -188,8 +186,7 @@ def read_metrics_tolerant(text: str | None) -> tuple[dict[str, np.ndarray], list
     if not rows:
         raise ValueError("metrics.csv is empty")
     header, body, warnings = rows[0], [row for row in rows[1:] if row], []
-    missing = [name for name in ("frames", "train_return") if name not in header]
-    if missing:
+    if missing := [name for name in ("frames", "train_return") if name not in header]:
         raise ValueError(f"metrics.csv has no {'/'.join(missing)} column")
     if body and len(body[-1]) < len(header):
         body.pop()

@@ -416,17 +416,14 @@ def dropout_over_training_table(cells: Cells, parts: int = TRAINING_PARTS) -> pd
             part_of = training_part(frames, final, parts)
             for part in range(parts):
                 index = part_of == part
-                rows.append(
-                    {"env": cell.env, "algo": cell.label, "seed": run.seed, "part": part + 1}
-                    | {"frames_from": round(part * final / parts)}
-                    | {"frames_to": round((part + 1) * final / parts)}
-                    | {"iterations": int(index.sum())}
-                    | {"iterations_dropping": int((kept[index] < 1.0).sum())}
-                    | {
-                        key: _finite_or_none(run.column(name)[index], reduce)
-                        for key, (name, reduce) in PART_REDUCTIONS.items()
-                    }
-                )
+                row = {"env": cell.env, "algo": cell.label, "seed": run.seed, "part": part + 1}
+                row["frames_from"] = round(part * final / parts)
+                row["frames_to"] = round((part + 1) * final / parts)
+                row["iterations"] = int(index.sum())
+                row["iterations_dropping"] = int((kept[index] < 1.0).sum())
+                for key, (name, reduce) in PART_REDUCTIONS.items():
+                    row[key] = _finite_or_none(run.column(name)[index], reduce)
+                rows.append(row)
     return frame(rows, OVER_TRAINING_COLUMNS)
 
 
@@ -445,12 +442,10 @@ def _pooled_parts(table: pd.DataFrame, reps: int, seed: int) -> list[dict[str, A
         row["least kept"] = kept_text(min(least)) if least else ""
         row["iterations dropping"] = f"{sum(of['iterations_dropping'])} of {sum(of['iterations'])}"
         for after, s in (("", ""), (" after the step", "_after")):
-            ends = (
-                min(values[f"ratio_min{s}_min"], default=None),
-                max(values[f"ratio_max{s}_max"], default=None),
-            )
-            text = "[" + ", ".join("" if v is None else g3(v) for v in ends) + "]"
-            row[f"kept ratio range{after}"] = "" if ends == (None, None) else text
+            low = min(values[f"ratio_min{s}_min"], default=None)
+            high = max(values[f"ratio_max{s}_max"], default=None)
+            text = "[" + ", ".join("" if v is None else g3(v) for v in (low, high)) + "]"
+            row[f"kept ratio range{after}"] = "" if low is None and high is None else text
         pooled.append(row)
     return pooled
 

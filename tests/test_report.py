@@ -326,7 +326,7 @@ def test_packaged_data_equals_shared_data():
 
 
 def test_page_table_by_hand(tmp_path: Path):
-    """Rows in declared order per task, each column's text, P(X > Y) against the column's baseline."""
+    """Rows in declared order per task, each column's text, P(X > Y) against its baseline."""
     finals = {("dog-run", "ppo"): [10.0, 20.0, 30.0], ("dog-run", "sd_ppo"): [15.0, 25.0, 35.0]}
     finals |= {("dog-run", "sd_ppo_quantile"): [1000.0 * (k + 1) for k in range(5)]}
     declared = {"name": "t", "rows": {"SD": "sd_ppo", "PPO": "ppo", "Q": "sd_ppo_quantile"}}
@@ -428,7 +428,7 @@ def test_dropout_over_training_and_after_step_diagnostics_by_hand(tmp_path: Path
 
 
 def test_curves_and_the_variance_ratio_panel_by_hand(tmp_path: Path):
-    """Curves on a grid, their bands, the ratio panel: a variant's surrogate variance / its base's."""
+    """Curves on a grid, their bands, the ratio panel: surrogate variance / the baseline's."""
     grid = np.array([0.0, 5.0, 10.0, 15.0])
     first = stats.interpolate_on_grid([0, 10], [0.0, 10.0], grid)
     second = stats.interpolate_on_grid([0, 10, 10], [2.0, 0.0, 12.0], grid)  # repeated frame

@@ -1,5 +1,4 @@
-"""The runs grouped into cells (environment x algorithm), paired, ordered, with statistics; the
-packaged copies of ``shared/data`` (Atari random/human scores, the paper's task order)."""
+"""The runs in cells (environment x algorithm), paired, ordered; the packaged ``shared/data``."""
 
 from __future__ import annotations
 

@@ -1,5 +1,4 @@
-"""Command line of the report: ``report DIR...``, ``report archive DIR... --to RECORDS`` and
-``report rebuild OUT...`` (see docs/reports.md)."""
+"""The report's command line: ``report DIR...``, ``archive`` and ``rebuild`` (docs/reports.md)."""
 
 from __future__ import annotations
 
@@ -69,8 +68,7 @@ class Arguments:
 
 
 def write_report(dirs: Sequence[str | Path], out: Path, **options: Any) -> dict[str, object]:
-    """Write the report of the runs under ``dirs`` into ``out`` and its ``arguments.json``;
-    ``options``: the other fields of :class:`Arguments`. Returns ``runs``, ``counted``, ``files``."""
+    """Write the report of ``dirs`` into ``out`` (``options``: the other fields of Arguments)."""
     a = Arguments(dirs, Path(out), **options)
     if a.reps < 1:
         raise ValueError(f"reps must be at least 1, got {a.reps}")
@@ -144,8 +142,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def _reports(args: argparse.Namespace) -> list[Arguments]:
-    """The reports a command line asks for (every rebuild's arguments first: a bad one stops
-    all); ``ValueError`` for bad input."""
+    """The reports a command line asks for, all read first (``ValueError`` for bad input)."""
     if "reports" in args:
         return [Arguments.read(Path(out)) for out in args.reports]
     for name in args.dirs:

@@ -1,5 +1,4 @@
-"""Runs read from run directories or run records, bad ones listed, and the archive of records
-(docs/reports.md, "Run records")."""
+"""Runs read from run directories or records, and the archive of records (docs/reports.md)."""
 
 from __future__ import annotations
 

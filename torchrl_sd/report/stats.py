@@ -33,7 +33,7 @@ def resamples_of(n: int) -> tuple[np.ndarray, np.ndarray]:
 def resamples(
     strata: Sequence[np.ndarray], reps: int, seed: int
 ) -> tuple[list[np.ndarray], np.ndarray]:
-    """Per stratum its runs' counts per resample, and each resample's probability (exact or drawn)."""
+    """Per stratum its runs' counts per resample, and each resample's probability."""
     sizes = [len(stratum) for stratum in strata]
     if math.prod(math.comb(2 * n - 1, n) for n in sizes) <= EXACT_LIMIT:
         spaces = [resamples_of(n) for n in sizes]

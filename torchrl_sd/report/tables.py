@@ -373,8 +373,7 @@ def _finite_or_none(values: np.ndarray, reduce: Any) -> float | None:
 
 
 def diagnostics_table(cells: Cells) -> pd.DataFrame:
-    """Per environment and algorithm, each diagnostic's mean, std and interval over runs: of each
-    run's mean over its iterations (of the log for ``log_*``)."""
+    """Per cell each diagnostic's mean, std and interval over runs of each run's mean (or log's)."""
     rows = []
     for cell in (c for c in cells.in_order() if c.counted):
         row: dict[str, Any] = {"env": cell.env, "algo": cell.label, "n_seeds": len(cell.counted)}
@@ -500,7 +499,7 @@ def aggregate_table(
     """Rows of ``aggregates.csv`` and notes (docs/reports.md, "Files written")."""
     notes: list[str] = []
     reference = atari_reference_scores()
-    groups = []  # per family (and MuJoCo+DMC together): name, normalisation, label -> task -> scores
+    groups = []  # per family, and MuJoCo+DMC: name, normalisation, label -> task -> scores
     for family in cells.families():
         raw = cells.finals_by_task(cells.envs_in(family))
         out: dict[str, dict[str, list[float]]] = {}

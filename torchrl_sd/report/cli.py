@@ -1,5 +1,4 @@
-"""Command line of the report: ``report DIR...``, ``report archive DIR... --to RECORDS`` and
-``report rebuild OUT...`` (see docs/reports.md)."""
+"""The report's command line: ``report DIR...``, ``archive`` and ``rebuild`` (docs/reports.md)."""
 
 from __future__ import annotations
 
@@ -63,15 +62,13 @@ class Arguments:
         except (OSError, ValueError) as error:
             raise ValueError(f"{path}: cannot be read ({error})") from error
         inputs = [(out / name).resolve() for name in data.pop("inputs")]
-        for name in inputs:
-            if not name.exists():
-                raise ValueError(f"{path}: its input {name} does not exist")
+        if gone := [name for name in inputs if not name.exists()]:
+            raise ValueError(f"{path}: its input {gone[0]} does not exist")
         return cls(inputs, out, versus=[_label_pair(p) for p in data.pop("versus")], **data)
 
 
 def write_report(dirs: Sequence[str | Path], out: Path, **options: Any) -> dict[str, object]:
-    """Write the report of the runs under ``dirs`` into ``out`` and its ``arguments.json``;
-    ``options``: the other fields of :class:`Arguments`. Returns ``runs``, ``counted``, ``files``."""
+    """Write the report of ``dirs`` into ``out`` (``options``: the other fields of Arguments)."""
     a = Arguments(dirs, Path(out), **options)
     if a.reps < 1:
         raise ValueError(f"reps must be at least 1, got {a.reps}")
@@ -83,29 +80,25 @@ def write_report(dirs: Sequence[str | Path], out: Path, **options: Any) -> dict[
         f"tables/{table['name']}.md": tables.page_table(cells, diagnostic, table)
         for table in a.page_tables
     }
-    over_training = tables.dropout_over_training_table(cells)
+    parts = tables.dropout_over_training_table(cells)
     aggregate, notes = tables.aggregate_table(cells, a.reps, a.seed, a.versus)
     files: dict[str, str | pd.DataFrame] = {
         ARGUMENTS_FILE: a.to_json(),
         "results.md": tables.render_results(cells, runs),
         "diagnostics.md": tables.render_diagnostics(diagnostic, a.reps, a.seed),
-        "dropout_over_training.md": tables.render_dropout_over_training(
-            over_training, a.reps, a.seed
-        ),
+        "dropout_over_training.md": tables.render_dropout_over_training(parts, a.reps, a.seed),
         "aggregates.md": tables.render_aggregates(aggregate, notes, a.reps, a.seed),
         **page,
         "results.csv": tables.results_table(cells),
         "runs.csv": tables.runs_table(runs, a.include_unfinished),
         "diagnostics.csv": diagnostic,
-        "dropout_over_training.csv": over_training,
+        "dropout_over_training.csv": parts,
         "aggregates.csv": aggregate,
     }
     (a.out / "tables" if page else a.out).mkdir(parents=True, exist_ok=True)
     for name, content in files.items():
-        if isinstance(content, str):
-            (a.out / name).write_text(content)
-        else:
-            tables.write_csv(a.out / name, content)
+        write = Path.write_text if isinstance(content, str) else tables.write_csv
+        write(a.out / name, content)
     written = [a.out / name for name in files]
     written += plots.write_figures(cells, a.out / "figures") if a.figures else []
     counted = sum(run.counted(a.include_unfinished) for run in runs)
@@ -149,8 +142,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def _reports(args: argparse.Namespace) -> list[Arguments]:
-    """The reports a command line asks for (every rebuild's arguments first: a bad one stops
-    all); ``ValueError`` for bad input."""
+    """The reports a command line asks for, all read first (``ValueError`` for bad input)."""
     if "reports" in args:
         return [Arguments.read(Path(out)) for out in args.reports]
     for name in args.dirs:

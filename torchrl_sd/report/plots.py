@@ -60,9 +60,7 @@ def _colors(labels: list[str]) -> dict[str, Any]:
     return {label: cmap(i % cmap.N) for i, label in enumerate(labels)}
 
 
-def frame_grid(
-    cells: Cells, env: str, column: str = "train_return", points: int = GRID_POINTS
-) -> np.ndarray:
+def frame_grid(cells: Cells, env: str, column: str) -> np.ndarray:
     """The frame grid of ``env``'s curves of ``column`` (docs/reports.md, "Curves")."""
     logged = [
         run.column("frames")[np.isfinite(run.column("frames")) & np.isfinite(run.column(column))]
@@ -70,9 +68,9 @@ def frame_grid(
         for run in cell.counted
     ]
     frames = np.unique(np.concatenate(logged)) if logged else np.array([])
-    if len(frames) <= points:
+    if len(frames) <= GRID_POINTS:
         return frames.astype(float)
-    return np.linspace(frames[0], frames[-1], points)
+    return np.linspace(frames[0], frames[-1], GRID_POINTS)
 
 
 def seed_curves(
@@ -106,10 +104,6 @@ def _mean_band(cells: Cells, curves: np.ndarray) -> tuple:
     return stats.bootstrap_mean_interval(curves, min(cells.reps, BAND_REPS), cells.seed)
 
 
-def _legend_label(cells: Cells, env: str, label: str) -> str:
-    return f"{label} (n={len(cells.get(env, label).counted)})"
-
-
 def frames_label(frames: float) -> str:
     """A frame count as a tick label.
 
@@ -127,6 +121,7 @@ def _frames_axis(ax: Any) -> None:
 
     ax.set_xlabel("frames")
     ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: frames_label(value)))
+    ax.grid(alpha=0.3)
 
 
 def plot_returns(cells: Cells, env: str, path: Path) -> bool:
@@ -140,14 +135,13 @@ def plot_returns(cells: Cells, env: str, path: Path) -> bool:
     fig = _figure(6.0 * len(columns), 4.0)
     for ax, column in zip(fig.subplots(1, len(columns), squeeze=False)[0], columns, strict=True):
         for label in labels:
-            curves = seed_curves(cells.get(env, label).counted, column, grids[column])
-            band = _mean_band(cells, curves)
-            _draw(ax, grids[column], band, colors[label], _legend_label(cells, env, label))
+            runs = cells.get(env, label).counted
+            band = _mean_band(cells, seed_curves(runs, column, grids[column]))
+            _draw(ax, grids[column], band, colors[label], f"{label} (n={len(runs)})")
         _frames_axis(ax)
         name = column.replace("_", " ")
         ax.set_ylabel(name)
         ax.set_title(f"{env}: {name} (mean over seeds, 95% band)", fontsize=9)
-        ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     _save(fig, path, 1, title=False)
     return True
@@ -202,12 +196,11 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
         if scale == "ratio":
             ax.axhline(1.0, color="grey", linestyle=":", linewidth=1)
         for label, index, grid, band in lines:
-            name = _legend_label(cells, env, label) if index == 0 else None
+            name = f"{label} (n={len(cells.get(env, label).counted)})" if index == 0 else None
             _draw(ax, grid, band, colors[label], name, linestyle="-" if index == 0 else "--")
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(ylabel, fontsize=8)
         _frames_axis(ax)
-        ax.grid(alpha=0.3)
     # one legend for all panels: in the first empty slot, else in the first panel
     handles, names = axes[0].get_legend_handles_labels()
     for ax in axes[len(panels) :]:
@@ -224,9 +217,8 @@ def plot_diagnostics(cells: Cells, env: str, path: Path) -> bool:
 def write_figures(cells: Cells, out: Path) -> list[Path]:
     """Per environment its returns and diagnostics figures, into ``out``; the files written."""
     out.mkdir(parents=True, exist_ok=True)
-    figures = [
-        (out / f"{slug(env)}_{kind}.png", plot, env)
-        for env in cells.envs
-        for kind, plot in (("returns", plot_returns), ("diagnostics", plot_diagnostics))
+    kinds = (("returns", plot_returns), ("diagnostics", plot_diagnostics))
+    paths = [
+        (out / f"{slug(env)}_{kind}.png", plot, env) for env in cells.envs for kind, plot in kinds
     ]
-    return [path for path, plot, env in figures if plot(cells, env, path)]
+    return [path for path, plot, env in paths if plot(cells, env, path)]

@@ -1,5 +1,4 @@
-"""Runs read from run directories or run records, bad ones listed, and the archive of records
-(docs/reports.md, "Run records")."""
+"""Runs read from run directories or records, and the archive of records (docs/reports.md)."""
 
 from __future__ import annotations
 
@@ -31,8 +30,8 @@ from torchrl_sd.run_schema import (
 RECORD_SUFFIX = ".run.json.gz"
 RECORD_FORMAT = "torchrl_sd run record"
 RECORD_VERSION = 1
-#: Above this size the archive warns: a record should stay a few hundred kB.
-RECORD_SIZE_WARNING = 500 * 1024
+#: Above this size (kB) the archive warns: a record should stay a few hundred kB.
+RECORD_SIZE_WARNING = 500
 #: Directories never searched for runs: Hydra's and W&B's own ``config.yaml`` live there.
 _SKIPPED_DIRS = {"wandb", "checkpoints", "__pycache__"}
 #: Environment families in the order of the report.
@@ -61,11 +60,9 @@ def find_run_dirs(root: str | Path) -> list[Path]:
 
 def _read_files(run_dir: Path) -> dict[str, str | None]:
     """The run's files as a record keeps them: text, ``None`` for a file it lacks."""
+    paths = {name: run_dir / name for name in (CONFIG_FILE, SUMMARY_FILE, METRICS_FILE)}
     return {
-        name: (run_dir / name).read_bytes().decode("utf-8", errors="replace")
-        if (run_dir / name).exists()
-        else None
-        for name in (CONFIG_FILE, SUMMARY_FILE, METRICS_FILE)
+        n: p.read_bytes().decode(errors="replace") if p.exists() else None for n, p in paths.items()
     }
 
 
@@ -109,27 +106,21 @@ def archive(roots: Sequence[str | Path], to: Path) -> tuple[list[tuple[Path, int
                 raise ValueError(f"{run_dir} and {names[name]} both give the record name {name}")
             names[name] = run_dir
             files, now = _read_files(run_dir), datetime.datetime.now(datetime.timezone.utc)
+            now = now.isoformat(timespec="seconds")
             try:
                 summary = json.loads(files[SUMMARY_FILE] or "{}")
             except ValueError:  # a torn summary.json: the archiving machine's description instead
                 summary = {}
             record = {"format": RECORD_FORMAT, "version": RECORD_VERSION, "source": str(run_dir)}
-            record |= {
-                "files": files,
-                "machine": summary.get("machine") or machine_description(),
-                "git": summary.get("code") or git_commit(run_dir),
-                "archived_at": now.isoformat(timespec="seconds"),
-            }
-            data = json.dumps(record, sort_keys=True).encode()
-            data = gzip.compress(data, compresslevel=9, mtime=0)
+            record |= {"files": files, "machine": summary.get("machine") or machine_description()}
+            record |= {"git": summary.get("code") or git_commit(run_dir), "archived_at": now}
+            data = gzip.compress(json.dumps(record, sort_keys=True).encode(), mtime=0)
             to.mkdir(parents=True, exist_ok=True)
             (to / f"{name}.tmp").write_bytes(data)
             os.replace(to / f"{name}.tmp", to / name)  # never a torn record
             written.append((to / name, len(data)))
-            if len(data) > RECORD_SIZE_WARNING:
-                notes.append(
-                    f"{to / name}: {len(data) / 1024:.0f} kB, more than a record should hold"
-                )
+            if (size := len(data) / 1024) > RECORD_SIZE_WARNING:
+                notes.append(f"{to / name}: {size:.0f} kB, more than a record should hold")
     return written, notes
 
 
@@ -194,8 +185,7 @@ def read_metrics_tolerant(text: str | None) -> tuple[dict[str, np.ndarray], list
     if not rows:
         raise ValueError("metrics.csv is empty")
     header, body, warnings = rows[0], [row for row in rows[1:] if row], []
-    missing = [name for name in ("frames", "train_return") if name not in header]
-    if missing:
+    if missing := [name for name in ("frames", "train_return") if name not in header]:
         raise ValueError(f"metrics.csv has no {'/'.join(missing)} column")
     if body and len(body[-1]) < len(header):
         body.pop()
@@ -255,12 +245,9 @@ class Run:
         """Why the run is left out, or ``None`` when it is counted."""
         if self.counted(include_unfinished):
             return None
-        reasons = {
-            FAILED: ["failed" + (f": {self.error}" if self.error else "")],
-            UNFINISHED: ["unfinished (no summary.json)"],
-            COMPLETED: [],
-        }.get(self.status, [f"status {self.status}"])
-        return "; ".join(reasons + self.problems)
+        failed = "failed" + (f": {self.error}" if self.error else "")
+        known = {FAILED: [failed], UNFINISHED: ["unfinished (no summary.json)"], COMPLETED: []}
+        return "; ".join(known.get(self.status, [f"status {self.status}"]) + self.problems)
 
     def column(self, name: str) -> np.ndarray:
         """A metrics column (all NaN when the run did not log it)."""
@@ -304,11 +291,8 @@ def load_run(path: str | Path, group_by: tuple[str, ...] = ()) -> Run:
         run.seed = int(seed) if seed is not None else None
     except (TypeError, ValueError):
         run.warnings.append(f"seed {seed!r} is not an integer")
-    parts = [
-        f"{key.rsplit('.', 1)[-1]}={value}"
-        for key in group_by
-        if (value := nested_get(run.config, key)) is not None
-    ]
+    values = [(key.rsplit(".", 1)[-1], nested_get(run.config, key)) for key in group_by]
+    parts = [f"{name}={value}" for name, value in values if value is not None]
     run.label = f"{run.algo}[{','.join(parts)}]" if parts else run.algo
     try:
         run.metrics, warnings = read_metrics_tolerant(files.get(METRICS_FILE))

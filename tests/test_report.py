@@ -175,10 +175,10 @@ def test_results_by_hand_mark_pairs_and_runs_left_out(report: Path):
     assert float(result(report, "HalfCheetah-v5", "sd_ppo")["eval_mean"]) == pytest.approx(1510.0)
     assert result(report, "dog-run", "ppo")["eval_mean"] == ""
     text = (report / "results.md").read_text()
-    # columns: env | ppo | sd_ppo; the better one bold; mean [95% interval] (n=seeds, flags)
+    # columns: env | ppo | sd_ppo; the better one bold; mean (the 3 seeds' range) (n=seeds, flags)
     parts = [
-        "| HalfCheetah-v5 | 1133 [1000, 1300] (n=3, 1 unfinished) | **1500** [1400, 1600] (n=3) |",
-        "| dog-run | **220.0** [200.0, 240.0] (n=3, 1 failed) | 160.0 [150.0, 170.0] (n=3, 1 failed) |",
+        "| HalfCheetah-v5 | 1133 (range 1000–1300) (n=3, 1 unfinished) | **1500** (range 1400–1600) (n=3) |",
+        "| dog-run | **220.0** (range 200.0–240.0) (n=3, 1 failed) | 160.0 (range 150.0–170.0) (n=3, 1 failed) |",
     ]
     parts += ["last 10 train returns", "95% percentile interval", "## Final evaluation return"]
     parts += ["## Runs not counted", "the last row is cut short, dropped", "loss is NaN"]
@@ -342,7 +342,7 @@ def test_page_table_by_hand(tmp_path: Path):
     assert rows[0][:3] == ["| SD", "3", "25.0 (range 15.0–35.0)"]
     assert rows[1][:3] == ["| PPO", "3", "20.0 (range 10.0–30.0)"]
     assert rows[2][:2] == ["| Q", "5"] and rows[2][2].startswith("3,000.0 [")
-    assert rows[2][3] == "1,000; 2,000; 3,000; 4,000; 5,000"
+    assert rows[2][3] == "1,000.0; 2,000.0; 3,000.0; 4,000.0; 5,000.0"  # at the digits
     # P(sd_ppo > ppo): 15 beats 10; 25 beats 10, 20; 35 beats all three: 6 of 9 pairs
     assert rows[0][4].startswith("0.67 [") and rows[1][4] == "—" and rows[2][4].startswith("1.00")
     assert (rows[0][5], rows[1][5], rows[2][5][:4]) == ("—", "—", "1.00")

@@ -157,7 +157,8 @@ def runs_table(runs: list[Run], include_unfinished: bool = False) -> pd.DataFram
 
 
 def _cell_text(cell: Cell | None, evaluation: bool) -> str:
-    """A cell of results.md: ``mean [low, high]`` at the mean's precision, and its n."""
+    """A cell of results.md at the mean's precision: ``mean [low, high]`` from 5 runs on,
+    ``mean (range low–high)`` with 2 to 4 (their percentile interval is no 95% interval), and n."""
     if cell is None:
         return ""
     prefix = "eval_" if evaluation else ""
@@ -165,7 +166,12 @@ def _cell_text(cell: Cell | None, evaluation: bool) -> str:
     text = format_number(mean)
     if mean is not None and cell.best_in_group and not evaluation:
         text = f"**{text}**"
-    if mean is not None and low is not None and high is not None:
+    finals = [run.final_eval_return if evaluation else run.final_return for run in cell.counted]
+    finals = [value for value in finals if value is not None and math.isfinite(value)]
+    if mean is not None and 1 < len(finals) < 5:
+        low, high = (format_number(f(finals), like=mean) for f in (min, max))
+        text += f" (range {low}–{high})"
+    elif mean is not None and low is not None and high is not None:
         text += f" [{format_number(low, like=mean)}, {format_number(high, like=mean)}]"
     if evaluation:
         return f"{text} (n={cell.n_eval})"
@@ -219,8 +225,9 @@ def render_results(cells: Cells, runs: list[Run]) -> str:
         "# Results",
         "",
         f"Final return (a run's mean of its last {FINAL_WINDOW} train returns): per cell the mean "
-        "over the counted runs, its interval and n; **bold**: the better of an SD variant and its "
-        "baseline. " + method_note(cells.reps, cells.seed),
+        "over the counted runs, its interval (from 5 runs; with 2 to 4, their range) and n; **bold**: "
+        "the highest mean of each group of a baseline and its variants. "
+        + method_note(cells.reps, cells.seed),
         "",
         f"Counted: {which}. "
         + (f"Runs end at {span} frames." if counted else "**No run is counted.**"),
@@ -260,7 +267,8 @@ PAGE_COLUMNS: Spec = {
     "n": lambda r: str(len(r["cell"].counted)),
     "final return": _final_returns,
     "seeds' final returns": lambda r: "; ".join(
-        thousands(run.final_return) for run in sorted(r["cell"].counted, key=lambda x: x.seed or 0)
+        f"{run.final_return:,.{r['digits']}f}"
+        for run in sorted(r["cell"].counted, key=lambda x: x.seed or 0)
     ),
     "kept fraction": _diagnostic("kept_fraction", text=kept_text),
     "steps per iteration": _diagnostic("early_stop_step", text="{:#.4g}".format),

@@ -180,9 +180,7 @@ def train(cfg: DictConfig, run_dir: Path, resume: Resume | None = None) -> dict[
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
-    if device.type == "cpu" and compiles_minibatch_step(
-        cfg, compiler_available=cxx_compiler_available(cfg)
-    ):
+    if device.type == "cpu" and compiles_step(cfg):
         start_vector_isa_probe()  # overlaps with what follows, until the step is compiled
 
     with mujoco_warnings_logged():
@@ -381,6 +379,15 @@ def make_networks(algo: DictConfig, env: Any) -> tuple[Any, Any]:
     return make_agent(env, share_torso=algo.family != "trpo")
 
 
+def compiles_step(cfg: DictConfig) -> bool:
+    """Whether this run compiles its minibatch step; only ``compile=auto`` asks whether a C++
+    compiler is there (``true`` without one is a config error, ``false`` needs none)."""
+    needs_compiler = cfg.compile == "auto"
+    return compiles_minibatch_step(
+        cfg, compiler_available=not needs_compiler or cxx_compiler_available(cfg)
+    )
+
+
 def make_optimizer(cfg: DictConfig, loss: Any, critic: Any) -> tuple[Any, MinibatchStep]:
     """Adam and the minibatch step: forward, gradient, clipping, Adam (one graph when compiled).
 
@@ -388,7 +395,7 @@ def make_optimizer(cfg: DictConfig, loss: Any, critic: Any) -> tuple[Any, Miniba
     parameters only. PPO and ESPO: Adam on every parameter of the loss.
     """
     algo = cfg.algo
-    compile_step = compiles_minibatch_step(cfg, compiler_available=cxx_compiler_available(cfg))
+    compile_step = compiles_step(cfg)
     if algo.family == "trpo":
         optimizer = torch.optim.Adam(critic.parameters(), lr=algo.critic_lr, fused=True)
         return optimizer, MinibatchStep(

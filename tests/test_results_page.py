@@ -166,7 +166,6 @@ def versus(baseline: str | Callable[[str, str], str | None]) -> Cell:
 COLUMNS: dict[str, Cell] = {
     "task": lambda row: row.env,
     "n": lambda row: row.result["n_seeds"],
-    "seeds' final returns": lambda row: "; ".join(thousands(v, 0) for v in row.seeds),
     "final evaluation return": lambda row: thousands(float(row.result["eval_mean"]), 0),
     "kept fraction": lambda row: kept_cell(float(row.diagnostics["kept_fraction_mean"])),
     "steps per iteration": lambda row: f"{float(row.diagnostics['early_stop_step_mean']):#.4g}",
@@ -211,6 +210,11 @@ class Table:
 
 def final_return(digits: int) -> Cell:
     return lambda row: return_cell(row.result, row.seeds, digits)
+
+
+def seeds_cell(digits: int) -> Cell:
+    """Each seed's final return, by seed, at the table's digits."""
+    return lambda row: "; ".join(thousands(v, digits) for v in row.seeds)
 
 
 def same_threshold(baseline: str) -> Callable[[str, str], str]:
@@ -321,7 +325,8 @@ def test_each_study_table_is_its_committed_report(table: Table):
         parts = re.split(r"^\(([a-z0-9-]+)\)=$", PAGE.read_text(), flags=re.MULTILINE)
         assert include in dict(zip(parts[1::2], parts[2::2], strict=True))[table.label], include
     heading, *lines = page_tables(table.label)[table.index]
-    columns = COLUMNS | {"final return": final_return(table.digits)} | table.columns
+    seeds = {"seeds' final returns": seeds_cell(table.digits)}
+    columns = COLUMNS | {"final return": final_return(table.digits)} | seeds | table.columns
     unknown = [name for name in heading if name not in columns and name != "algorithm"]
     assert not unknown, f"columns no test checks: {unknown}"
     rows = table.rows()
